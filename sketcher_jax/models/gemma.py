@@ -1,0 +1,326 @@
+"""Gemma decoder blocks arranged as pi0's mixture of transformers (MoT).
+
+Several *streams* (here: the language backbone and the action expert) each have their own
+weights (norms, projections, MLP) but share one self-attention over the concatenation of
+their tokens. A stream may be absent from a call (`None`): reasoning decode runs the
+backbone alone, action sampling runs the expert alone against the backbone's KV cache.
+
+Parameter names follow the Gemma release (`q_einsum`, `kv_einsum`, `attn_vec_einsum`,
+`gating_einsum`, `linear`, `pre_attention_norm`, `pre_ffw_norm`, `final_norm`,
+`input_embedding`); stream i > 0 carries the suffix `_i`, as in openpi checkpoints.
+
+KV cache: `k, v` are f32/bf16[layers, B, S, K, H]. A call with a cache either attends to
+`concat(cache, new)` without changing it (`write_index=None`, used by action sampling), or
+writes the new keys into the fixed-size buffer at `write_index` and attends to the buffer
+(reasoning decode). The caller supplies the boolean attention mask over the keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sketcher_jax.models.common import Array, logical_param, remat_policy
+
+REMAT_POLICIES = ("none", "full", "dots")
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """One transformer stream. Streams of one MoT share depth, heads, kv heads and head_dim."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"GemmaConfig.{f.name} must be a positive int, got {v!r}")
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(
+                f"GemmaConfig: num_heads={self.num_heads} must be a multiple of "
+                f"num_kv_heads={self.num_kv_heads}"
+            )
+
+
+GEMMA_2B = GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256)
+GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256)
+
+
+def check_streams(configs: Sequence[GemmaConfig]) -> None:
+    """Streams that share attention must agree on the attention geometry."""
+    first = configs[0]
+    for i, c in enumerate(configs[1:], 1):
+        for name in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            if getattr(c, name) != getattr(first, name):
+                raise ValueError(
+                    f"stream {i} has {name}={getattr(c, name)} but stream 0 has {getattr(first, name)}; "
+                    "mixture-of-transformers streams share attention and depth"
+                )
+
+
+def _suffix(i: int) -> str:
+    return "" if i == 0 else f"_{i}"
+
+
+class RMSNorm(nn.Module):
+    """Gemma RMSNorm: x * rsqrt(mean(x^2) + eps) * (1 + scale), statistics in fp32."""
+
+    param_dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        scale = logical_param(
+            self, "scale", nn.initializers.zeros, (x.shape[-1],), ("norm",), self.param_dtype
+        )
+        x32 = x.astype(jnp.float32)
+        y = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + 1e-6)
+        return (y * (1.0 + scale.astype(jnp.float32))).astype(x.dtype)
+
+
+def apply_rope(x: Array, positions: Array, max_wavelength: float = 10_000.0) -> Array:
+    """Rotary embedding of x [B, T, N, H] at integer positions [B, T] (half-split layout)."""
+    half = x.shape[-1] // 2
+    freq = max_wavelength ** (-jnp.arange(half, dtype=jnp.float32) * 2.0 / x.shape[-1])
+    angle = positions[..., None].astype(jnp.float32) * freq  # [B, T, half]
+    sin, cos = jnp.sin(angle)[..., None, :], jnp.cos(angle)[..., None, :]
+    x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+def attention_impl(name: str, dtype) -> str | None:
+    """'auto' picks cuDNN's fused kernel on GPU for half-precision compute, XLA elsewhere."""
+    if name == "auto":
+        half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+        return "cudnn" if half and jax.default_backend() == "gpu" else "xla"
+    if name not in ("xla", "cudnn"):
+        raise ValueError(f"attention implementation must be 'auto', 'xla' or 'cudnn', got {name!r}")
+    return name
+
+
+class Attention(nn.Module):
+    """Self-attention shared by all present streams; per-stream projections."""
+
+    configs: Sequence[GemmaConfig]
+    dtype: jnp.dtype = jnp.float32
+    param_dtype: jnp.dtype = jnp.float32
+    implementation: str = "auto"
+
+    @nn.compact
+    def __call__(self, xs, positions, mask, cache, write_index):
+        c0 = self.configs[0]
+        N, K, H = c0.num_heads, c0.num_kv_heads, c0.head_dim
+        init = nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=())
+        qs, ks, vs = [], [], []
+        for i, (x, c) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                continue
+            wq = logical_param(
+                self,
+                f"q_einsum{_suffix(i)}",
+                init,
+                (N, c.width, H),
+                ("heads", "embed", "head_dim"),
+                self.param_dtype,
+            )
+            wkv = logical_param(
+                self,
+                f"kv_einsum{_suffix(i)}",
+                nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+                (2, K, c.width, H),
+                (None, "kv_heads", "embed", "head_dim"),
+                self.param_dtype,
+            )
+            x = x.astype(self.dtype)
+            qs.append(jnp.einsum("BTD,NDH->BTNH", x, wq.astype(self.dtype)))
+            kv = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
+            ks.append(kv[0])
+            vs.append(kv[1])
+        q = apply_rope(jnp.concatenate(qs, axis=1), positions) * jnp.asarray(H**-0.5, self.dtype)
+        k = apply_rope(jnp.concatenate(ks, axis=1), positions)
+        v = jnp.concatenate(vs, axis=1)
+
+        if cache is None:
+            new_cache, keys, values = (k, v), k, v
+        elif write_index is None:
+            keys = jnp.concatenate([cache[0].astype(self.dtype), k], axis=1)
+            values = jnp.concatenate([cache[1].astype(self.dtype), v], axis=1)
+            new_cache = (k, v)
+        else:
+            ck = jax.lax.dynamic_update_slice_in_dim(cache[0], k.astype(cache[0].dtype), write_index, axis=1)
+            cv = jax.lax.dynamic_update_slice_in_dim(cache[1], v.astype(cache[1].dtype), write_index, axis=1)
+            new_cache, keys, values = (ck, cv), ck.astype(self.dtype), cv.astype(self.dtype)
+
+        out = jax.nn.dot_product_attention(
+            q,
+            keys,
+            values,
+            mask=mask[:, None],
+            scale=1.0,
+            implementation=attention_impl(self.implementation, self.dtype),
+        )  # [B, T, N, H]
+
+        outs, start = [], 0
+        for i, (x, c) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                outs.append(None)
+                continue
+            wo = logical_param(
+                self,
+                f"attn_vec_einsum{_suffix(i)}",
+                init,
+                (N, H, c.width),
+                ("heads", "head_dim", "embed"),
+                self.param_dtype,
+            )
+            seg = out[:, start : start + x.shape[1]]
+            start += x.shape[1]
+            outs.append(jnp.einsum("BTNH,NHD->BTD", seg, wo.astype(self.dtype)))
+        return outs, new_cache
+
+
+class FeedForward(nn.Module):
+    """GeGLU MLP: linear(gelu(x W_gate) * (x W_up))."""
+
+    config: GemmaConfig
+    dtype: jnp.dtype = jnp.float32
+    param_dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        c = self.config
+        w_gating = logical_param(
+            self,
+            "gating_einsum",
+            nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=(0,)),
+            (2, c.width, c.mlp_dim),
+            (None, "embed", "mlp"),
+            self.param_dtype,
+        )
+        w_linear = logical_param(
+            self,
+            "linear",
+            nn.initializers.lecun_normal(),
+            (c.mlp_dim, c.width),
+            ("mlp", "embed"),
+            self.param_dtype,
+        )
+        h = jnp.einsum("BTD,CDF->CBTF", x.astype(self.dtype), w_gating.astype(self.dtype))
+        h = jax.nn.gelu(h[0], approximate=True) * h[1]
+        return jnp.einsum("BTF,FD->BTD", h, w_linear.astype(self.dtype))
+
+
+class Block(nn.Module):
+    """One MoT layer: per-stream pre-norms and MLPs around the shared attention."""
+
+    configs: Sequence[GemmaConfig]
+    dtype: jnp.dtype = jnp.float32
+    param_dtype: jnp.dtype = jnp.float32
+    implementation: str = "auto"
+
+    @nn.compact
+    def __call__(self, xs, positions, mask, cache, write_index):
+        normed = [
+            None if x is None else RMSNorm(self.param_dtype, name=f"pre_attention_norm{_suffix(i)}")(x)
+            for i, x in enumerate(xs)
+        ]
+        attn, new_cache = Attention(
+            self.configs, self.dtype, self.param_dtype, self.implementation, name="attn"
+        )(normed, positions, mask, cache, write_index)
+        out = []
+        for i, (x, a, c) in enumerate(zip(xs, attn, self.configs)):
+            if x is None:
+                out.append(None)
+                continue
+            x = x + a.astype(x.dtype)
+            h = RMSNorm(self.param_dtype, name=f"pre_ffw_norm{_suffix(i)}")(x)
+            h = FeedForward(c, self.dtype, self.param_dtype, name=f"mlp{_suffix(i)}")(h)
+            out.append(x + h.astype(x.dtype))
+        return out, new_cache
+
+
+class MixtureOfTransformers(nn.Module):
+    """The Gemma trunk over several streams: embedder (stream 0's vocabulary), layers, final norms.
+
+    `__call__(xs, positions, mask, cache=None, write_index=None)`:
+      xs: per-stream embeddings [B, T_i, width_i] or None; positions i32[B, sum T_i];
+      mask bool[B, sum T_i, S_keys]; returns (per-stream outputs after the final norm,
+      KV for the new tokens or the updated buffer, stacked over layers).
+    """
+
+    configs: Sequence[GemmaConfig]
+    vocab_size: int
+    dtype: jnp.dtype = jnp.float32
+    param_dtype: jnp.dtype = jnp.float32
+    remat: str = "none"
+    scan: bool = True
+    implementation: str = "auto"
+
+    def setup(self):
+        check_streams(self.configs)
+        c0 = self.configs[0]
+        self.input_embedding = self.param(
+            "input_embedding",
+            nn.with_logical_partitioning(nn.initializers.normal(stddev=c0.width**-0.5), ("vocab", "embed")),
+            (self.vocab_size, c0.width),
+            self.param_dtype,
+        )
+        block = Block
+        if self.remat != "none":
+            block = nn.remat(block, policy=remat_policy(self.remat), prevent_cse=not self.scan)
+        kwargs = dict(
+            configs=self.configs,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            implementation=self.implementation,
+        )
+        if self.scan:
+            self.layers = nn.scan(
+                block,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=(nn.broadcast, nn.broadcast, 0, nn.broadcast),
+                length=c0.depth,
+                metadata_params={nn.PARTITION_NAME: "layers"},
+            )(**kwargs)
+        else:
+            for i in range(c0.depth):
+                setattr(self, f"layers_{i}", block(**kwargs))
+        for i in range(len(self.configs)):
+            setattr(self, f"final_norm{_suffix(i)}", RMSNorm(self.param_dtype))
+
+    def embed(self, tokens: Array) -> Array:
+        """Token ids [B, T] -> embeddings scaled by sqrt(width) (Gemma), in the compute dtype."""
+        emb = jnp.take(self.input_embedding, tokens, axis=0).astype(self.dtype)
+        return emb * jnp.asarray(self.configs[0].width ** 0.5, self.dtype)
+
+    def logits(self, x: Array) -> Array:
+        """Tied-embedding logits in fp32: [B, T, width] -> [B, T, vocab]."""
+        return jnp.einsum("BTD,VD->BTV", x.astype(jnp.float32), self.input_embedding.astype(jnp.float32))
+
+    def __call__(self, xs, positions, mask, cache=None, write_index=None):
+        xs = list(xs)
+        if len(xs) != len(self.configs):
+            raise ValueError(f"expected {len(self.configs)} streams (None for absent), got {len(xs)}")
+        xs = [None if x is None else x.astype(self.dtype) for x in xs]
+        if self.scan:
+            xs, new_cache = self.layers(xs, positions, mask, cache, write_index)
+        else:
+            layer_caches = []
+            for i in range(self.configs[0].depth):
+                blk = getattr(self, f"layers_{i}")
+                layer_cache = None if cache is None else jax.tree.map(lambda c, i=i: c[i], cache)
+                xs, kv = blk(xs, positions, mask, layer_cache, write_index)
+                layer_caches.append(kv)
+            new_cache = jax.tree.map(lambda *c: jnp.stack(c), *layer_caches)
+        outs = [None if x is None else getattr(self, f"final_norm{_suffix(i)}")(x) for i, x in enumerate(xs)]
+        return outs, new_cache

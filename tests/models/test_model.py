@@ -1,0 +1,190 @@
+"""Model equivalences (KV cache vs full forward, cached vs uncached action sampling), masks, losses."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from sketcher_jax import flow, losses
+from sketcher_jax.models import get_model_config
+from tests.models._helpers import PREFIX, prefix_obs
+
+RTOL = 1e-5
+
+
+def _logits(model, params, hidden):
+    return model.module.apply({"params": params}, hidden, method=lambda m, h: m.logits(h))
+
+
+@pytest.fixture(scope="module")
+def full(model, params, batch):
+    hidden, _ = jax.jit(model.forward)(params, batch.obs, batch.actions, jnp.ones((2,)))
+    return np.asarray(_logits(model, params, hidden))
+
+
+def _close(a, b, rtol=RTOL):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(np.abs(b).max(), 1e-6)
+    assert np.abs(a - b).max() <= rtol * scale, np.abs(a - b).max() / scale
+
+
+def test_cached_decoding_matches_full_forward(model, params, batch, full):
+    """prefill + decode_step token by token == logits of one full forward (fp32)."""
+    cache, gate = jax.jit(model.prefill, static_argnums=2)(params, prefix_obs(batch.obs, PREFIX), 8)
+    rows = np.arange(2)
+    last = np.asarray(PREFIX) - 1
+    embedding = params["llm"]["input_embedding"]
+    ids = [model.config.bor_id, model.config.boa_id]
+    _close(gate, full[rows, last][:, ids])
+    del embedding
+    step = jax.jit(model.decode_step)
+    tokens = np.asarray(batch.obs.tokens)
+    for i in range(1, 5):  # sample 0 decodes <BOR> r r r; only compare where sample i is valid
+        logits, cache = step(params, cache, jnp.asarray(tokens[rows, last + i]))
+        valid = [0] if i > 1 else [0, 1]
+        _close(np.asarray(logits)[valid], full[valid, last[valid] + i])
+
+
+def test_sample_actions_cached_equals_recomputed(model, params, batch):
+    obs_gate = prefix_obs(batch.obs, PREFIX, extra=1)  # prefix + gate token
+    cache, _ = model.prefill(params, prefix_obs(batch.obs, PREFIX), 4)
+    gate = batch.obs.tokens[np.arange(2), np.asarray(PREFIX)]
+    _, cache = model.decode_step(params, cache, gate)
+    noise = jax.random.normal(jax.random.key(3), batch.actions.shape)
+    cached = jax.jit(lambda p, c, s, n: model.sample_actions(p, c, s, noise=n, num_steps=3))(
+        params, cache, batch.obs.state, noise
+    )
+    uncached = model.sample_actions_uncached(params, obs_gate, noise, num_steps=3)
+    _close(cached, uncached)
+    assert cached.shape == (2, model.config.action_horizon, model.config.action_dim)
+
+
+def test_prefix_does_not_see_suffix(model, params, batch):
+    """Changing reasoning tokens and actions leaves the prefix outputs unchanged."""
+    fwd = jax.jit(model.forward)
+    h1, _ = fwd(params, batch.obs, batch.actions, jnp.ones((2,)))
+    tokens = batch.obs.tokens.at[0, 7:9].set(11)
+    h2, _ = fwd(params, batch.obs.replace(tokens=tokens), batch.actions + 1.0, jnp.full((2,), 0.3))
+    np.testing.assert_allclose(np.asarray(h1[0, :7]), np.asarray(h2[0, :7]), rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(h1[0, 7:10] - h2[0, 7:10])).max() > 1e-4  # later tokens do see them
+
+
+def test_state_token_does_not_see_actions(model, params, batch):
+    """The state token's output (and so the velocity of nothing else) is independent of the actions;
+    each action token's velocity depends on the other actions (one bidirectional block)."""
+
+    def suffix(actions):
+        def run(m):
+            o = batch.obs
+            prefix, valid, ar = m.embed_prefix(o.images, o.image_mask, o.tokens, o.input_mask, o.ar_mask)
+            emb, sar = m.embed_suffix(o.state, actions, jnp.ones((2,)))
+            valid = jnp.concatenate([valid, jnp.ones((2, emb.shape[1]), bool)], 1)
+            ar = jnp.concatenate([ar, jnp.broadcast_to(sar, (2, emb.shape[1]))], 1)
+            from sketcher_jax.models.sketcher import prefix_lm_mask
+
+            (_, out), _ = m.trunk([prefix, emb], jnp.cumsum(valid, 1) - 1, prefix_lm_mask(valid, ar))
+            return out
+
+        return np.asarray(model.module.apply({"params": params}, method=run))
+
+    a = suffix(batch.actions)
+    b = suffix(batch.actions.at[:, -1].add(5.0))
+    np.testing.assert_allclose(a[:, 0], b[:, 0], rtol=1e-5, atol=1e-6)  # state token
+    assert np.abs(a[:, 1] - b[:, 1]).max() > 1e-4  # first action sees the last one
+
+
+def test_reasoning_token_does_not_see_later_tokens(model, params, batch, full):
+    tokens = batch.obs.tokens.at[0, 8].set(12)
+    hidden, _ = model.forward(params, batch.obs.replace(tokens=tokens), batch.actions, jnp.ones((2,)))
+    changed = np.asarray(_logits(model, params, hidden))
+    np.testing.assert_allclose(changed[0, :8], full[0, :8], rtol=1e-5, atol=1e-5)
+    assert np.abs(changed[0, 8] - full[0, 8]).max() > 1e-4
+
+
+def test_gate_only_bor_or_boa(model, params, batch):
+    cache, gate_logits = model.prefill(params, prefix_obs(batch.obs, PREFIX), 2)
+    assert gate_logits.shape == (2, 2)
+    choice = model._gate_choice(gate_logits)
+    assert set(np.asarray(choice).tolist()) <= {model.config.bor_id, model.config.boa_id}
+
+
+def test_flow_matching_hand_computed():
+    actions = jnp.array([[[1.0, 2.0]]])
+    noise = jnp.array([[[3.0, -1.0]]])
+    x_t, u = flow.noisy_actions(noise, actions, jnp.array([0.25]))
+    np.testing.assert_allclose(x_t, [[[0.25 * 3 + 0.75 * 1, 0.25 * -1 + 0.75 * 2]]])
+    np.testing.assert_allclose(u, [[[2.0, -3.0]]])
+    v = jnp.array([[[2.5, 0.0]]])
+    loss, n = losses.flow_matching_loss(v, u, jnp.array([[[True, False]]]))
+    assert float(loss) == pytest.approx(0.25) and float(n) == 1.0  # only dim 0: (2.5 - 2)^2
+    t = flow.sample_time(jax.random.key(0), 20_000)
+    assert float(t.min()) >= 0.001 and float(t.max()) <= 1.0
+    assert float(t.mean()) == pytest.approx(0.001 + 0.999 * 0.6, abs=0.01)  # Beta(1.5, 1) mean 0.6
+
+
+def test_chunked_cross_entropy_matches_direct():
+    rng = np.random.default_rng(0)
+    h = jnp.asarray(rng.normal(size=(2, 7, 8)), jnp.float32)
+    emb = jnp.asarray(rng.normal(size=(11, 8)), jnp.float32)
+    y = jnp.asarray(rng.integers(0, 11, (2, 7)))
+    w = jnp.asarray(rng.integers(0, 2, (2, 7)), jnp.float32)
+    ce, correct, _ = losses.chunked_cross_entropy(h, emb, y, w, chunk=3)
+    logits = jnp.einsum("btd,vd->btv", h, emb)
+    direct = optax.softmax_cross_entropy_with_integer_labels(logits, y)
+    np.testing.assert_allclose(ce, jnp.sum(direct * w), rtol=1e-5)
+    np.testing.assert_allclose(correct, jnp.sum((logits.argmax(-1) == y) * w))
+
+
+def test_overfit_one_batch(model, params, batch):
+    """Both loss terms drop clearly on a single batch within a few hundred steps."""
+    opt = optax.adam(3e-3)
+
+    @jax.jit
+    def step(p, s, k):
+        (loss, m), g = jax.value_and_grad(model.loss, has_aux=True)(p, batch, k)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, m
+
+    p, s = params, opt.init(params)
+    first = None
+    for i in range(200):
+        p, s, m = step(p, s, jax.random.key(i % 4))  # few noise draws: a fixed regression target set
+        first = first or {k: float(v) for k, v in m.items()}
+    last = {k: float(v) for k, v in m.items()}
+    assert last["text_loss"] < 0.1 * first["text_loss"]
+    assert last["action_loss"] < 0.5 * first["action_loss"]
+    assert last["gate_accuracy"] == 1.0 and last["token_accuracy"] == 1.0
+
+
+def test_bad_config_values():
+    tiny = get_model_config("tiny")
+    with pytest.raises(ValueError, match="remat"):
+        tiny.replace(remat="sometimes")
+    with pytest.raises(ValueError, match="boa_id=5000 outside vocab_size=1024"):
+        tiny.replace(boa_id=5000)
+    with pytest.raises(ValueError, match="shared attention|share attention"):
+        tiny.replace(expert=tiny.expert.__class__(32, 2, 64, 4, 1, 32))
+    with pytest.raises(ValueError, match="unknown model variant 'huge'"):
+        get_model_config("huge")
+
+
+def test_sharded_loss_equals_single_device(model, params, batch):
+    """The loss and its gradient under an fsdp=4 x data=2 mesh of 8 CPU devices match 1 device."""
+    from sketcher_jax import sharding
+
+    assert len(jax.devices()) == 8
+    big = jax.tree.map(lambda x: jnp.concatenate([x] * 4), batch)  # 8 samples: one per device
+    mesh = sharding.make_mesh(data=2, fsdp=4)
+    p_shard = sharding.logical_sharding(model.abstract_params(), mesh)
+    fn = jax.value_and_grad(model.loss, has_aux=True)
+    (loss1, _), g1 = jax.jit(fn)(params, big, jax.random.key(5))
+    sharded = jax.jit(fn, in_shardings=(p_shard, sharding.batch_sharding(mesh), None))
+    (loss8, m8), g8 = sharded(
+        jax.device_put(params, p_shard), jax.device_put(big, sharding.batch_sharding(mesh)), jax.random.key(5)
+    )
+    np.testing.assert_allclose(float(loss8), float(loss1), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g8)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    assert p_shard["llm"]["layers"]["mlp"]["linear"].spec == (None, "tensor", "fsdp")
+    assert p_shard["llm"]["input_embedding"].spec == ("tensor", "fsdp")
