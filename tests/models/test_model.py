@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from jax.sharding import PartitionSpec as P
 
 from sketcher_jax import flow, losses
 from sketcher_jax.models import get_model_config
@@ -186,5 +187,5 @@ def test_sharded_loss_equals_single_device(model, params, batch):
     np.testing.assert_allclose(float(loss8), float(loss1), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g8)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    assert p_shard["llm"]["layers"]["mlp"]["linear"].spec == (None, "tensor", "fsdp")
-    assert p_shard["llm"]["input_embedding"].spec == ("tensor", "fsdp")
+    assert p_shard["llm"]["layers"]["mlp"]["linear"].spec == P(None, "tensor", "fsdp")
+    assert p_shard["llm"]["input_embedding"].spec == P("tensor", "fsdp")
