@@ -189,3 +189,29 @@ def test_sharded_loss_equals_single_device(model, params, batch):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     assert p_shard["llm"]["layers"]["mlp"]["linear"].spec == P(None, "tensor", "fsdp")
     assert p_shard["llm"]["input_embedding"].spec == P("tensor", "fsdp")
+
+
+def test_generate_matches_stepwise_greedy_and_stops_per_example(model, params, batch):
+    """`generate` (lax.while_loop) == a Python loop of decode_step; each example stops at its <EOR>."""
+    cache, _ = model.prefill(params, prefix_obs(batch.obs, PREFIX), 8)
+    first = jnp.array([10, 20], jnp.int32)  # distinct inputs -> distinct greedy continuations
+    logits, cache = model.decode_step(params, cache, first)
+    expected, c, lg = [], cache, logits
+    for _ in range(4):
+        tok = jnp.argmax(lg, -1).astype(jnp.int32)
+        expected.append(np.asarray(tok))
+        lg, c = model.decode_step(params, c, tok)
+    expected = np.stack(expected, 1)
+    out, lengths, _ = model.generate(params, cache, logits, jax.random.key(0), max_len=4)
+    np.testing.assert_array_equal(np.asarray(out), expected)
+    # Declare sample 0's first greedy token to be <EOR>: it stops there, sample 1 runs on.
+    eor = int(expected[0, 0])
+    assert eor not in expected[1].tolist(), expected
+    stopper = type(model)(model.config.replace(eor_id=eor))
+    out, lengths, _ = stopper.generate(params, cache, logits, jax.random.key(0), max_len=4)
+    assert np.asarray(lengths).tolist() == [1, 4]
+    pad = model.config.pad_id
+    np.testing.assert_array_equal(np.asarray(out)[0], [eor, pad, pad, pad])
+    np.testing.assert_array_equal(np.asarray(out)[1], expected[1])
+    sampled, _, _ = model.generate(params, cache, logits, jax.random.key(1), max_len=4, temperature=1.0)
+    assert sampled.shape == (2, 4)
