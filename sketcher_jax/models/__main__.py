@@ -13,17 +13,14 @@ import jax
 
 from sketcher_jax.models.config import VARIANTS, get_model_config
 from sketcher_jax.models.model import SketcherModel
+from sketcher_jax.models.sketcher import param_group
 
 COMPONENTS = {
-    "vision (img)": lambda path: path[0] == "img",
-    "backbone (llm, stream 0)": lambda path: path[0] == "llm" and not _is_expert(path),
-    "action expert (llm, stream 1)": lambda path: path[0] == "llm" and _is_expert(path),
+    "vision (img)": lambda path: param_group(path) == "vision",
+    "backbone (llm, stream 0)": lambda path: param_group(path) == "llm",
+    "action expert (llm, stream 1)": lambda path: path[0] == "llm" and param_group(path) == "expert",
     "action head": lambda path: path[0] not in ("img", "llm"),
 }
-
-
-def _is_expert(path: tuple[str, ...]) -> bool:
-    return any(p.endswith("_1") and not p.startswith("layers_") for p in path)
 
 
 def parameter_table(variant: str) -> list[tuple[str, int]]:

@@ -15,6 +15,7 @@ pure functions (loss, prefill, decode, action sampling).
 from __future__ import annotations
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from sketcher_jax.models import siglip
@@ -128,3 +129,23 @@ class ActionSketcher(nn.Module):
         (prefix_out, suffix_out), _ = self.trunk([prefix, suffix], positions, prefix_lm_mask(valid, ar))
         text_out = prefix_out[:, -tokens.shape[1] :]
         return text_out, self.velocity(suffix_out[:, 1:])
+
+
+PARAM_GROUPS = ("vision", "llm", "expert")
+
+
+def param_group(path: tuple[str, ...]) -> str:
+    """The part a parameter belongs to, from its path in the params tree: "vision" (`img`),
+    "expert" (stream-1 weights of `llm`, suffixed `_1`, and the action head) or "llm" (the rest)."""
+    if path[0] == "img":
+        return "vision"
+    if path[0] != "llm":
+        return "expert"  # state_proj, action_in_proj, action_time_mlp_*, action_out_proj
+    return "expert" if any(p.endswith("_1") and not p.startswith("layers_") for p in path) else "llm"
+
+
+def param_groups(params) -> dict:
+    """A tree like `params` whose leaves are the group names (for optax.multi_transform)."""
+    return jax.tree_util.tree_map_with_path(
+        lambda kp, _: param_group(tuple(str(getattr(k, "key", k)) for k in kp)), params
+    )

@@ -1,0 +1,74 @@
+"""Shared training configuration; `stage1.py`, `stage2.py`, `stage3.py` specialise it.
+
+Every value a user may change lives here and is overridable from the command line
+(`--config.optimizer.lr.llm=3e-5`). Variants (`:pi0`, `:small`, `:tiny`) pick the model size and
+the matching batch/length defaults; the paper's recipe (appendix, "Detailed configuration for
+each training stage") is the `pi0` default.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = ("pi0", "small", "tiny")
+# Optimiser groups: which parameters each learning rate applies to (see train/optimizer.py).
+GROUPS = ("vision", "llm", "expert")
+
+
+def get_base_config(variant: str) -> ml_collections.ConfigDict:
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {VARIANTS}")
+    c = ml_collections.ConfigDict()
+    c.variant = variant
+    c.stage = 3
+    c.seed = 0
+    c.num_train_steps = 1000
+    c.num_epochs = 0  # > 0: derive num_train_steps from the dataset size (stage 3 uses 20)
+    c.init_from = ""  # params-only export of the previous stage (or an imported pi0 checkpoint)
+
+    c.model = ml_collections.ConfigDict()
+    c.model.variant = variant  # sketcher_jax.models.VARIANTS
+    c.model.dtype = "bfloat16" if variant != "tiny" else "float32"
+    c.model.param_dtype = "float32"
+    c.model.remat = "full" if variant == "pi0" else "none"
+    c.model.attention = "auto"
+    c.model.num_images = 3  # base view, wrist view, sketch image
+
+    c.data = ml_collections.ConfigDict()
+    c.data.path = ""  # empty: the built-in MJX suite, generated into `cache_dir` on first use
+    c.data.cache_dir = "~/.cache/sketcher_jax/datasets"
+    c.data.tasks = ("stack_blocks", "place_a2b_left", "place_a2b_right")
+    c.data.episodes_per_task = {"pi0": 200, "small": 200, "tiny": 8}[variant]
+    c.data.max_len = {"pi0": 1280, "small": 512, "tiny": 192}[variant]  # total sequence incl. images
+    c.data.num_workers = 0
+    c.data.mode_balanced = True
+
+    c.batch_size = {"pi0": 32, "small": 32, "tiny": 8}[variant]  # global batch
+    c.grad_accumulation = {"pi0": 2, "small": 1, "tiny": 1}[variant]
+
+    c.optimizer = ml_collections.ConfigDict()
+    c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-6, "llm": 1e-5, "expert": 1e-4})
+    c.optimizer.frozen = ("vision",)  # groups that get no update and no optimiser state
+    c.optimizer.schedule = "constant"  # "constant" (with warmup) or "cosine"
+    c.optimizer.warmup_fraction = 0.05
+    c.optimizer.weight_decay = 0.05
+    c.optimizer.b1 = 0.9
+    c.optimizer.b2 = 0.95
+    c.optimizer.clip_norm = 1.0
+    c.optimizer.ema_decay = 0.0  # > 0 keeps an EMA of the params (exported instead of the raw ones)
+
+    c.loss = ml_collections.ConfigDict({"text": 1.0, "action": 1.0})
+
+    c.augment = ml_collections.ConfigDict()
+    c.augment.perturb = True  # stage-3 sketch perturbation inside the jitted step
+    c.augment.min_iou = 0.8
+    c.augment.point_radius = 5.0
+
+    c.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1})
+
+    c.log_every = 10
+    c.checkpoint_every = 200
+    c.keep_checkpoints = 3
+    c.eval_every = 0  # > 0: closed-loop MJX evaluation every N steps
+    c.eval_num_envs = 16
+    return c

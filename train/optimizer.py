@@ -1,0 +1,56 @@
+"""The paper's optimiser recipe with optax: AdamW with one learning rate per part of the model.
+
+Parts ("vision", "llm", "expert"; see `sketcher_jax.models.sketcher.param_group`) each get their
+own schedule through `optax.multi_transform`; frozen parts get `optax.set_to_zero()`, which has
+no state, so they carry no Adam moments. Global-norm clipping comes first, gradient
+accumulation wraps everything in `optax.MultiSteps`.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+import optax
+
+from sketcher_jax.models.sketcher import PARAM_GROUPS, param_groups
+
+
+def make_schedule(peak: float, total_steps: int, warmup_fraction: float, kind: str) -> optax.Schedule:
+    """Linear warmup from 0 over `warmup_fraction` of the steps, then constant or cosine decay to 0."""
+    warmup = int(round(warmup_fraction * total_steps))
+    if kind == "constant":
+        return optax.warmup_constant_schedule(0.0, peak, warmup) if warmup else optax.constant_schedule(peak)
+    if kind == "cosine":
+        if not warmup:
+            return optax.cosine_decay_schedule(peak, max(total_steps, 1))
+        return optax.warmup_cosine_decay_schedule(
+            0.0, peak, warmup, max(total_steps, warmup + 1), end_value=0.0
+        )
+    raise ValueError(f"optimizer.schedule must be 'constant' or 'cosine', got {kind!r}")
+
+
+def make_optimizer(
+    cfg: ml_collections.ConfigDict, total_steps: int
+) -> tuple[optax.GradientTransformation, dict[str, optax.Schedule]]:
+    """(optimizer over the params tree, the schedule of every trained group) from `cfg.optimizer`.
+
+    `total_steps` counts optimiser updates (after accumulation)."""
+    o = cfg.optimizer
+    unknown = set(o.frozen) - set(PARAM_GROUPS)
+    if unknown:
+        raise ValueError(f"optimizer.frozen has unknown groups {sorted(unknown)}; groups: {PARAM_GROUPS}")
+    schedules, transforms = {}, {}
+    for group in PARAM_GROUPS:
+        if group in o.frozen:
+            transforms[group] = optax.set_to_zero()
+            continue
+        lr = float(o.lr[group])
+        if lr < 0:
+            raise ValueError(f"optimizer.lr.{group} must be >= 0, got {lr}")
+        schedules[group] = make_schedule(lr, total_steps, o.warmup_fraction, o.schedule)
+        transforms[group] = optax.adamw(schedules[group], b1=o.b1, b2=o.b2, weight_decay=o.weight_decay)
+    tx = optax.multi_transform(transforms, param_groups)
+    if o.clip_norm > 0:
+        tx = optax.chain(optax.clip_by_global_norm(o.clip_norm), tx)
+    if cfg.grad_accumulation > 1:
+        tx = optax.MultiSteps(tx, every_k_schedule=cfg.grad_accumulation)
+    return tx, schedules
