@@ -1,0 +1,259 @@
+"""The grain input pipeline: mode-balanced sampling, sample construction, batching, workers, device_put.
+
+Sampling (the paper's eq. 1): the reasoning set D_R and the action set D_A are each a grain
+`MapDataset` of sample refs (episode, step, is_action), seeded, shuffled (a fresh permutation every
+epoch: `EpochShuffle`) and repeated forever, then combined with
+`MapDataset.mix([reasoning, action], weights=[w, 1 - w])` (w = 0.5). grain's proportional mix is a
+deterministic interleave (R, A, R, A, ... for equal weights), so every reasoning sample is drawn with
+frequency w / |D_R| and every action sample with (1 - w) / |D_A| -- exactly 1/(2|D_R|) and
+1/(2|D_A|) over whole epochs -- and every even batch holds both modes equally (stratified, with lower
+variance than independent coin flips).
+
+The mixed refs are mapped to samples (`samples.SampleBuilder`: decode the episode record, resize the
+images, tokenise), batched (as a `MapDataset`, so batch i is a function of i alone), turned into an
+`IterDataset` (threads: `ReadOptions`) and optionally prefetched by worker processes (`mp_prefetch`).
+Everything is a pure function of (seed, batch index): the stream is the same for any number of
+threads or workers, and `iterator.get_state()` / `set_state()` restore it exactly (bitwise-identical
+batches).
+Multi-host: each process reads the slice `shard_index::shard_count` of the mixed stream.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+from sketcher_jax.data.episodes import EpisodeReader
+from sketcher_jax.data.normalize import NormStats
+from sketcher_jax.data.samples import SampleBuilder, SampleConfig, sample_refs
+from sketcher_jax.text import SequenceBuilder
+
+
+class EpochShuffle(grain.MapDataset):
+    """`parent` repeated forever in a fresh seeded permutation every epoch (numpy's PCG64 permutation of
+    (seed, epoch), cached per epoch).
+
+    Stands in for grain's `shuffle().repeat()`, whose per-index Feistel shuffle costs ~1 ms per element
+    for small datasets (e.g. 10 reasoning samples) in grain 0.2.19; this is O(1) per element after one
+    O(n) permutation per epoch."""
+
+    def __init__(self, parent: grain.MapDataset, seed: int):
+        super().__init__(parent)
+        self._n = len(parent)
+        if self._n == 0:
+            raise ValueError("cannot shuffle an empty dataset")
+        self._seed = int(seed)
+        self._perms: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return sys.maxsize
+
+    def __str__(self) -> str:
+        return f"EpochShuffle(n={self._n}, seed={self._seed})"
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        perm = self._perms.get(epoch)
+        if perm is None:
+            perm = np.random.default_rng([self._seed, epoch]).permutation(self._n)
+            if len(self._perms) >= 2:
+                self._perms.pop(min(self._perms), None)
+            self._perms[epoch] = perm
+        return perm
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return self.slice(index)
+        epoch, pos = divmod(int(index), self._n)
+        return self._parent[int(self._perm(epoch)[pos])]
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_perms"] = {}
+        return state
+
+
+def mode_balanced(
+    reasoning: grain.MapDataset | Sequence,
+    action: grain.MapDataset | Sequence,
+    *,
+    seed: int,
+    reasoning_weight: float = 0.5,
+) -> grain.MapDataset:
+    """Infinite mix of the two modes: each side repeated and reshuffled every epoch with its own seed
+    (derived from `seed`; `EpochShuffle`), then `grain.MapDataset.mix` with weights (w, 1 - w). An empty
+    reasoning set gives the action set alone."""
+    if not 0.0 < reasoning_weight < 1.0:
+        raise ValueError(f"reasoning_weight must be in (0, 1), got {reasoning_weight}")
+    as_ds = lambda d: d if isinstance(d, grain.MapDataset) else grain.MapDataset.source(d)  # noqa: E731
+    reasoning, action = as_ds(reasoning), as_ds(action)
+    seed_r, seed_a = (int(s) for s in np.random.SeedSequence(seed).generate_state(2))
+    if len(action) == 0:
+        raise ValueError("the action set is empty")
+    a = EpochShuffle(action, seed_a)
+    if len(reasoning) == 0:
+        return a
+    r = EpochShuffle(reasoning, seed_r)
+    return grain.MapDataset.mix([r, a], weights=[reasoning_weight, 1.0 - reasoning_weight])
+
+
+class _EpisodeCache:
+    """A small per-process LRU cache of decoded episodes (records hold whole episodes)."""
+
+    def __init__(self, reader: EpisodeReader, size: int):
+        self.reader, self.size = reader, size
+        self._lock = threading.Lock()
+        self._items: collections.OrderedDict[int, Any] = collections.OrderedDict()
+
+    def get(self, i: int):
+        with self._lock:
+            if i in self._items:
+                self._items.move_to_end(i)
+                return self._items[i]
+        ep = self.reader[i]
+        with self._lock:
+            self._items[i] = ep
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+        return ep
+
+    def __getstate__(self):
+        return {"reader": self.reader, "size": self.size}
+
+    def __setstate__(self, state):
+        self.__init__(state["reader"], state["size"])
+
+
+class MakeSample(grain.transforms.Map):
+    """grain transform: ref row (episode, step, is_action) -> sample dict."""
+
+    def __init__(self, reader: EpisodeReader, builder: SampleBuilder, cache_size: int = 8):
+        self.cache = _EpisodeCache(reader, cache_size)
+        self.builder = builder
+
+    def map(self, ref):
+        e, t, is_action = (int(v) for v in ref)
+        return self.builder(self.cache.get(e), t, bool(is_action), episode_index=e)
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Pipeline knobs.
+
+    Attributes:
+      batch_size: samples per batch (per process).
+      seed: the sampling seed.
+      samples: shapes of a sample (horizon, image size, action dim, sketch spec, norm mode).
+      reasoning_weight: share of reasoning samples (0.5 = eq. 1).
+      num_threads / prefetch_buffer: in-process reading threads and their buffer (`ReadOptions`).
+      num_workers: worker processes (`mp_prefetch`); 0 = none.
+      worker_buffer: batches buffered per worker.
+      episode_cache: decoded episodes kept per process.
+      normalize: normalise state/action with the dataset's norm stats.
+      shard_index / shard_count: this process's slice of the stream (None = jax.process_index/count).
+    """
+
+    batch_size: int
+    samples: SampleConfig
+    seed: int = 0
+    reasoning_weight: float = 0.5
+    num_threads: int = 4
+    prefetch_buffer: int = 16
+    num_workers: int = 0
+    worker_buffer: int = 2
+    episode_cache: int = 8
+    normalize: bool = True
+    shard_index: int | None = None
+    shard_count: int | None = None
+
+
+def make_dataset(
+    data: str | os.PathLike | EpisodeReader,
+    sequences: SequenceBuilder,
+    config: PipelineConfig,
+    *,
+    norm_stats: NormStats | None = None,
+) -> grain.IterDataset:
+    """The batched `IterDataset` of mode-balanced samples of the dataset at `data`.
+
+    Norm stats: `norm_stats` if given, else the dataset's (when `config.normalize`).
+    """
+    reader = data if isinstance(data, EpisodeReader) else EpisodeReader(data)
+    if norm_stats is None and config.normalize:
+        norm_stats = reader.norm_stats()
+    builder = SampleBuilder(sequences, config.samples, norm_stats if config.normalize else None)
+    r_refs, a_refs = sample_refs(reader.info["episodes"])
+    ds = mode_balanced(list(r_refs), list(a_refs), seed=config.seed, reasoning_weight=config.reasoning_weight)
+    index, count = config.shard_index, config.shard_count
+    if index is None or count is None:
+        import jax
+
+        index, count = jax.process_index(), jax.process_count()
+    if count > 1:
+        ds = ds[index::count]
+    # Batching the MapDataset (before the iterator) makes each batch a function of its index alone, so
+    # the workers of mp_prefetch (which slice the dataset) yield whole batches in order and the stream
+    # does not depend on the number of workers or threads.
+    ds = ds.map(MakeSample(reader, builder, config.episode_cache)).batch(
+        config.batch_size, drop_remainder=True
+    )
+    read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch_buffer)
+    it = ds.to_iter_dataset(read)
+    if config.num_workers > 0:
+        it = it.mp_prefetch(
+            grain.MultiprocessingOptions(
+                num_workers=config.num_workers, per_worker_buffer_size=config.worker_buffer
+            )
+        )
+    return it
+
+
+def device_put(batch: Any, mesh) -> Any:
+    """Places a host batch (pytree of arrays with a leading batch dim) on `mesh` with
+    `sharding.batch_sharding` (batch split over data x fsdp). Multi-process: each process passes its
+    local batch and gets the global array."""
+    import jax
+
+    from sketcher_jax.sharding import batch_sharding
+
+    sharding = batch_sharding(mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(batch, sharding)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
+
+
+def measure_throughput(
+    make: Callable[[int], grain.IterDataset],
+    workers: Sequence[int] = (0, 1, 2, 4),
+    *,
+    num_batches: int = 20,
+    warmup: int = 2,
+) -> dict[int, float]:
+    """Samples/s of the dataset `make(num_workers)` for each worker count (after `warmup` batches, which
+    include worker start-up).
+
+    E.g. `make = lambda n: make_dataset(path, seqs, dataclasses.replace(cfg, num_workers=n))`."""
+    out: dict[int, float] = {}
+    for n in workers:
+        it = iter(make(n))
+        try:
+            for _ in range(warmup):
+                next(it)
+            t0, samples = time.perf_counter(), 0
+            for _ in range(num_batches):
+                b = next(it)
+                samples += int(np.shape(b["is_action"])[0])
+            out[n] = samples / (time.perf_counter() - t0)
+        finally:
+            close = getattr(it, "close", None)
+            if close is not None:
+                close()
+    return out
