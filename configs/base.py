@@ -25,6 +25,8 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.num_train_steps = 1000
     c.num_epochs = 0  # > 0: derive num_train_steps from the dataset size (stage 3 uses 20)
     c.init_from = ""  # params-only export of the previous stage (or an imported pi0 checkpoint)
+    c.tokenizer = ""  # SentencePiece model file; empty: the built-in tokenizer
+    c.tokenizer_preset = "auto"  # "paligemma": gate tokens on ids 257020-257022 (PALIGEMMA_SPECIAL)
 
     c.model = ml_collections.ConfigDict()
     c.model.variant = variant  # sketcher_jax.models.VARIANTS

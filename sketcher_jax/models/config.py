@@ -85,6 +85,37 @@ class ModelConfig:
     def replace(self, **changes) -> ModelConfig:
         return dataclasses.replace(self, **changes)
 
+    def to_dict(self) -> dict:
+        """JSON-ready nested dict (towers as dicts of their fields); inverse of `from_dict`."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ModelConfig:
+        """Rebuilds a config from `to_dict` output; unknown or missing fields are an error naming them."""
+        if not isinstance(data, dict):
+            raise ValueError(f"ModelConfig.from_dict expects a dict, got {type(data).__name__}")
+
+        def build(kind, d, where):
+            if not isinstance(d, dict):
+                raise ValueError(f"ModelConfig field {where!r} must be a dict, got {type(d).__name__}")
+            names = {f.name for f in dataclasses.fields(kind)}
+            required = {
+                f.name
+                for f in dataclasses.fields(kind)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+            }
+            if unknown := sorted(set(d) - names):
+                raise ValueError(f"unknown {kind.__name__} fields at {where!r}: {unknown}")
+            if missing := sorted(required - set(d)):
+                raise ValueError(f"missing {kind.__name__} fields at {where!r}: {missing}")
+            return d
+
+        d = dict(build(cls, data, "<root>"))
+        d["vision"] = siglip.VisionConfig(**build(siglip.VisionConfig, d["vision"], "vision"))
+        for name in ("backbone", "expert"):
+            d[name] = GemmaConfig(**build(GemmaConfig, d[name], name))
+        return cls(**d)
+
 
 VARIANTS: dict[str, ModelConfig] = {
     # The paper's model: PaliGemma-3B (SigLIP So400m/14 + Gemma 2B) + Gemma-300M action expert.

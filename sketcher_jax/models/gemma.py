@@ -300,8 +300,8 @@ class MixtureOfTransformers(nn.Module):
 
     def embed(self, tokens: Array) -> Array:
         """Token ids [B, T] -> embeddings scaled by sqrt(width) (Gemma), in the compute dtype."""
-        emb = jnp.take(self.input_embedding, tokens, axis=0).astype(self.dtype)
-        return emb * jnp.asarray(self.configs[0].width ** 0.5, self.dtype)
+        emb = jnp.take(self.input_embedding, tokens, axis=0).astype(jnp.float32)
+        return (emb * self.configs[0].width ** 0.5).astype(self.dtype)  # scale in fp32, as openpi
 
     def logits(self, x: Array) -> Array:
         """Tied-embedding logits in fp32: [B, T, width] -> [B, T, vocab]."""

@@ -74,12 +74,13 @@ class ActionSketcher(nn.Module):
             scan=c.scan,
             implementation=c.attention,
         )
-        w = c.expert.width
-        self.state_proj = _dense(w, ("action", "embed"), dt, pdt, "state_proj")
-        self.action_in_proj = _dense(w, ("action", "embed"), dt, pdt, "action_in_proj")
-        self.action_time_mlp_in = _dense(w, ("mlp", "embed"), dt, pdt, "action_time_mlp_in")
-        self.action_time_mlp_out = _dense(w, ("mlp", "embed"), dt, pdt, "action_time_mlp_out")
-        self.action_out_proj = _dense(c.action_dim, ("embed", "action"), dt, pdt, "action_out_proj")
+        # The action head is small and computes in fp32 (as openpi), whatever the trunk's dtype.
+        w, f32 = c.expert.width, jnp.float32
+        self.state_proj = _dense(w, ("action", "embed"), f32, pdt, "state_proj")
+        self.action_in_proj = _dense(w, ("action", "embed"), f32, pdt, "action_in_proj")
+        self.action_time_mlp_in = _dense(w, ("mlp", "embed"), f32, pdt, "action_time_mlp_in")
+        self.action_time_mlp_out = _dense(w, ("mlp", "embed"), f32, pdt, "action_time_mlp_out")
+        self.action_out_proj = _dense(c.action_dim, ("embed", "action"), f32, pdt, "action_out_proj")
 
     # -- embeddings ------------------------------------------------------------------------------
 

@@ -1,0 +1,271 @@
+"""Batched tabletop environment in the MuJoCo Playground style: pure, jittable `reset` / `step`.
+
+Action (f32[5], absolute targets, see `ACTION_LAYOUT`):
+  [0:3] x, y, z  tool-centre-point target in the world frame (m), clipped to the workspace
+  [3]   yaw      gripper yaw target about world z (rad), clipped to [-3.2, 3.2]
+  [4]   gripper  0 = open, 1 = closed (values between interpolate the finger targets)
+
+Control runs at 1 / (timestep * n_substeps) Hz (default 10 Hz: 20 substeps of 5 ms).
+
+`State.info` holds: rng (the episode key, reserved for disturbances), step (int32), subtask (int32:
+index of the first incomplete subtask, == S when all are done), subtask_done (bool[S], monotone; a
+subtask completes when its relation holds and the fingers are open), success_step (int32, first step
+at which the task was solved, -1 before), failed (bool, physics blow-up), and the task variables under
+'task' (e.g. 'objs': int32[K], the object ids of the task's roles). `State.metrics` holds float32
+success, failed, subtask_done (f32[S]) and penetration (deepest contact, m). Once `done` (physics
+failure, or success when `done_on_success`), `step` returns the state unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjx_envs import scene
+
+ACTION_LAYOUT = ("x", "y", "z", "yaw", "gripper")
+ACTION_DIM = len(ACTION_LAYOUT)
+PROPRIO_DIM = 13  # qpos of x, y, z, yaw, finger_l, finger_r; their qvel; gripper opening command
+
+
+@struct.dataclass
+class State:
+    """One environment state (or a batch of them, leading axis per field, under vmap)."""
+
+    data: mjx.Data
+    obs: dict[str, jax.Array]
+    reward: jax.Array  # f32[]
+    done: jax.Array  # f32[] (1.0 = terminal)
+    metrics: dict[str, jax.Array]
+    info: dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Env knobs: control rate, image size for ground-truth sketches, failure thresholds."""
+
+    n_substeps: int = 20
+    image_width: int = 224
+    image_height: int = 224
+    max_penetration: float = 0.015  # deeper contact (m) = physics failure
+    max_qvel: float = 100.0  # faster joint velocity = physics failure
+    done_on_success: bool = False
+    layout_jitter: float = 0.01  # cell-centre jitter (m)
+    yaw_range: float = 0.4  # initial object yaw in [-yaw_range, yaw_range] (rad)
+
+
+# Layout grid: objects go to distinct cells, spaced so open fingers clear a neighbour.
+GRID_X = (-0.10, 0.0, 0.10)
+GRID_Y = (-0.18, -0.06, 0.06, 0.18)
+GRID_DY = 0.12
+
+
+class TabletopEnv:
+    """A task on the tabletop scene. `reset(rng) -> State`, `step(State, f32[5]) -> State`, both pure."""
+
+    def __init__(self, task, config: EnvConfig | None = None, scene_config: scene.SceneConfig | None = None):
+        self.task = task
+        self.config = config or EnvConfig()
+        self.scene_config = scene_config or task.scene_config()
+        self.mj_model: mujoco.MjModel = scene.build_model(self.scene_config)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+        self.num_objects = len(self.scene_config.blocks)
+        self.obj_size = np.array([b.size for b in self.scene_config.blocks], np.float32)  # f32[N, 3] half
+        self.obj_half = self.obj_size[:, 2].copy()  # f32[N] half-height (resting centre height)
+        self.obj_symmetry = np.array([b.symmetry for b in self.scene_config.blocks], np.float32)  # f32[N]
+        self.obj_colors = tuple(b.color for b in self.scene_config.blocks)
+        self.obj_qadr = np.array([m.jnt_qposadr[m.joint(f"obj{i}").id] for i in range(self.num_objects)])
+        self.obj_vadr = np.array([m.jnt_dofadr[m.joint(f"obj{i}").id] for i in range(self.num_objects)])
+        self.obj_body = np.array([m.body(f"obj{i}").id for i in range(self.num_objects)])
+        self.ego_cam = m.camera(scene.EGO_CAMERA).id
+        self.ego_fovy = float(m.cam_fovy[self.ego_cam])
+        self.dt = float(m.opt.timestep) * self.config.n_substeps
+        cells = np.array([(x, y) for x in GRID_X for y in GRID_Y], np.float32)
+        self._cells = cells  # f32[C, 2]
+        # Neighbour of each cell at +/- one column in y (-1 when off the grid).
+        ny = len(GRID_Y)
+        col = np.arange(len(cells)) % ny
+        self._nbr = {
+            s: np.where((col + s >= 0) & (col + s < ny), np.arange(len(cells)) + s, -1) for s in (-1, 1)
+        }
+
+    # -- geometry helpers (jittable) ---------------------------------------------------------------
+
+    def ee_pos(self, data: mjx.Data) -> jax.Array:
+        """f32[3] tool centre point (the slide joints' values)."""
+        return data.qpos[0:3]
+
+    def ee_yaw(self, data: mjx.Data) -> jax.Array:
+        return data.qpos[3]
+
+    def finger_opening(self, data: mjx.Data) -> jax.Array:
+        """f32[] mean inner-face offset of the two fingers (m)."""
+        return 0.5 * (data.qpos[4] + data.qpos[5])
+
+    def obj_pos(self, data: mjx.Data) -> jax.Array:
+        """f32[N, 3] object centres."""
+        return data.xpos[self.obj_body]
+
+    def obj_mat(self, data: mjx.Data) -> jax.Array:
+        """f32[N, 3, 3] object rotation matrices (columns = body axes in world)."""
+        return data.xmat[self.obj_body]
+
+    def obj_yaw(self, data: mjx.Data) -> jax.Array:
+        """f32[N] yaw of each object's x axis about world z (rad)."""
+        mat = self.obj_mat(data)
+        return jnp.arctan2(mat[:, 1, 0], mat[:, 0, 0])
+
+    def penetration(self, data: mjx.Data) -> jax.Array:
+        """f32[] deepest active contact penetration (m, >= 0)."""
+        con = data._impl.contact
+        if con.dist.shape[0] == 0:
+            return jnp.zeros(())
+        return jnp.maximum(0.0, -jnp.min(con.dist))
+
+    # -- reset / step ------------------------------------------------------------------------------
+
+    def _layout(self, rng: jax.Array, reserve: int) -> jax.Array:
+        """f32[N, 2] object xy on distinct jittered grid cells; slot 0's +reserve y-neighbour stays free."""
+        k0, k1, k2 = jax.random.split(rng, 3)
+        ncell = len(self._cells)
+        if reserve:
+            nbr = jnp.asarray(self._nbr[reserve])
+            first = jax.random.choice(k0, ncell, p=jnp.asarray(self._nbr[reserve] >= 0, jnp.float32))
+            scores = jax.random.uniform(k1, (ncell,))
+            scores = scores.at[first].set(-1.0).at[nbr[first]].set(-1.0)
+            _, rest = jax.lax.top_k(scores, self.num_objects - 1)
+            idx = jnp.concatenate([first[None], rest])
+        else:
+            _, idx = jax.lax.top_k(jax.random.uniform(k1, (ncell,)), self.num_objects)
+        jit = self.config.layout_jitter
+        return jnp.asarray(self._cells)[idx] + jax.random.uniform(
+            k2, (self.num_objects, 2), minval=-jit, maxval=jit
+        )
+
+    def reset(self, rng: jax.Array) -> State:
+        """A fresh episode: random task variables (which colour plays which role) and layout."""
+        rng, k_task, k_lay, k_yaw = jax.random.split(rng, 4)
+        tvars = self.task.sample_vars(k_task, self.num_objects)
+        perm = tvars["perm"]  # int32[N]: slot j of the layout holds object perm[j]
+        slot_xy = self._layout(k_lay, self.task.layout_reserve)
+        xy = jnp.zeros((self.num_objects, 2)).at[perm].set(slot_xy)
+        yaw = jax.random.uniform(k_yaw, (self.num_objects,), minval=-1.0, maxval=1.0) * self.config.yaw_range
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        qpos = qpos.at[0:3].set(jnp.asarray(scene.HOME)).at[4:6].set(scene.FINGER_OPEN)
+        pos = jnp.concatenate([xy, jnp.asarray(self.obj_half)[:, None] + 1e-4], axis=1)
+        quat = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], axis=1)
+        qadr = self.obj_qadr[:, None] + np.arange(7)[None]
+        qpos = qpos.at[qadr].set(jnp.concatenate([pos, quat], axis=1))
+        ctrl = jnp.concatenate([jnp.asarray(scene.HOME), jnp.zeros(1), jnp.full(2, scene.FINGER_OPEN)])
+        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, ctrl=ctrl)
+        # Position kinematics only (bodies, geoms, cameras): much cheaper to compile than mjx.forward,
+        # and mjx.step recomputes everything from qpos/qvel anyway.
+        for fn in (mjx.kinematics, mjx.com_pos, mjx.camlight):
+            data = fn(self.mjx_model, data)
+        tvars = self.task.after_reset(self, data, tvars)
+        nsub = self.task.num_subtasks
+        info = {
+            "rng": rng,
+            "step": jnp.zeros((), jnp.int32),
+            "subtask": jnp.zeros((), jnp.int32),
+            "subtask_done": jnp.zeros((nsub,), bool),
+            "success_step": jnp.full((), -1, jnp.int32),
+            "failed": jnp.zeros((), bool),
+            "task": tvars,
+        }
+        metrics = self._metrics(data, info, jnp.zeros((), bool))
+        return State(data, self._obs(data, jnp.zeros(())), jnp.zeros(()), jnp.zeros(()), metrics, info)
+
+    def action_to_ctrl(self, action: jax.Array) -> jax.Array:
+        """f32[5] absolute action -> f32[6] actuator controls (clipped to the ranges)."""
+        lo, hi = self.mj_model.actuator_ctrlrange[:4].T
+        target = jnp.clip(action[:4], lo, hi)
+        finger = scene.FINGER_OPEN * (1.0 - jnp.clip(action[4], 0.0, 1.0))
+        return jnp.concatenate([target, jnp.stack([finger, finger])]).astype(jnp.float32)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """Advance one control step (n_substeps physics steps) with absolute targets f32[5]."""
+        data = state.data.replace(ctrl=self.action_to_ctrl(action))
+
+        def substep(d, _):
+            d = mjx.step(self.mjx_model, d)
+            return d, self.penetration(d)
+
+        data, pen = jax.lax.scan(substep, data, None, length=self.config.n_substeps)
+        info = dict(state.info)
+        step = state.info["step"] + 1
+        failed = self._blew_up(data, jnp.max(pen))
+        cond = self.task.conditions(self, data, info["task"])  # bool[S]
+        released = self.finger_opening(data) > 0.6 * scene.FINGER_OPEN
+        nsub = self.task.num_subtasks
+        current = state.info["subtask"]
+        newly = cond & released & (jnp.arange(nsub) <= current)
+        done_flags = state.info["subtask_done"] | newly
+        subtask = jnp.sum(jnp.cumprod(done_flags.astype(jnp.int32)))
+        success = jnp.all(cond) & released & ~failed
+        success_step = jnp.where((state.info["success_step"] < 0) & success, step, state.info["success_step"])
+        info.update(
+            step=step, subtask=subtask, subtask_done=done_flags, success_step=success_step, failed=failed
+        )
+        metrics = self._metrics(data, info, success)
+        done = failed | (success & self.config.done_on_success)
+        # Sanitise a blown-up state so that NaNs never propagate into batched reductions.
+        data = jax.tree.map(lambda new, old: jnp.where(failed, old, new), data, state.data)
+        data = data.replace(
+            qpos=jnp.nan_to_num(data.qpos), qvel=jnp.where(failed, 0.0, jnp.nan_to_num(data.qvel))
+        )
+        new = State(
+            data=data,
+            obs=self._obs(data, action[4]),
+            reward=success.astype(jnp.float32),
+            done=done.astype(jnp.float32),
+            metrics=metrics,
+            info=info,
+        )
+        # Frozen once done (the failure flag and metrics stay as they were at termination).
+        return jax.tree.map(lambda old, nw: jnp.where(state.done > 0, old, nw), state, new)
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _blew_up(self, data: mjx.Data, penetration: jax.Array) -> jax.Array:
+        """NaN/inf state, runaway velocity, or a contact deeper than `max_penetration` in any substep."""
+        finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+        fast = jnp.max(jnp.abs(data.qvel)) > self.config.max_qvel
+        deep = penetration > self.config.max_penetration
+        return ~finite | fast | deep
+
+    def _metrics(self, data: mjx.Data, info: dict, success: jax.Array) -> dict[str, jax.Array]:
+        return {
+            "success": success.astype(jnp.float32),
+            "failed": info["failed"].astype(jnp.float32),
+            "subtask_done": info["subtask_done"].astype(jnp.float32),
+            "penetration": jnp.nan_to_num(self.penetration(data), nan=1.0),
+        }
+
+    def _obs(self, data: mjx.Data, grip_cmd: jax.Array) -> dict[str, jax.Array]:
+        proprio = jnp.concatenate([data.qpos[:6], data.qvel[:6], jnp.reshape(grip_cmd, (1,))])
+        objects = jnp.concatenate([self.obj_pos(data), data.xquat[self.obj_body]], axis=1)
+        return {"state": proprio.astype(jnp.float32), "objects": objects.astype(jnp.float32)}
+
+    # -- host-side text ----------------------------------------------------------------------------
+
+    def instruction(self, task_vars: dict, seed: int = 0) -> str:
+        """Episode instruction for one env's task variables (numpy / host values), phrasing by seed."""
+        return self.task.instruction(self, _host(task_vars), seed)
+
+    def subtask_text(self, task_vars: dict, k: int) -> str:
+        """Text of subtask `k` (clipped to the last one) for one env."""
+        k = min(int(k), self.task.num_subtasks - 1)
+        return self.task.subtask_texts(self, _host(task_vars))[k]
+
+
+def _host(tree):
+    return jax.tree.map(np.asarray, tree)

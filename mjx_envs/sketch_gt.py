@@ -1,0 +1,68 @@
+"""Ground-truth Visual Sketch of the current subtask, from geometry projected into the ego camera.
+
+For subtask k ("move object o to goal g, turning it by dyaw"):
+  bbox        image box of o's 8 projected box corners
+  point       grasp keypoint: o's projected centre
+  star_point  o's goal centre, projected
+  arrow       point -> star_point
+  rotation    rotation_z_ccw / rotation_z_cw at the grasp point when `task.rotation` says so (rotate_object;
+              ccw = counter-clockwise seen from above, which is also how it looks in the ego view)
+
+`gt_arrays` is jittable (one env; vmap for a batch); `to_sketch` turns one env's arrays into a validated
+`sketcher_jax.sketch.Sketch` on the host. Pixel conventions are those of `mjx_envs.camera`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_envs import camera as cam
+from mjx_envs import scene
+from sketcher_jax.sketch import Rotation, Sketch, validate
+
+
+def ego_camera(env, data) -> cam.Camera:
+    return cam.camera_from_data(
+        env.mj_model, data, scene.EGO_CAMERA, env.config.image_width, env.config.image_height
+    )
+
+
+def gt_arrays(env, state) -> dict[str, jax.Array]:
+    """Per-env ground truth: subtask int32[], bbox f32[4], point f32[2], star f32[2], arrow f32[4],
+    rotation int32[] (+1 ccw, -1 cw, 0 none) and visible bool[] (all projected points in front)."""
+    task, d = env.task, state.data
+    k = jnp.minimum(state.info["subtask"], task.num_subtasks - 1)
+    obj, goal, _ = task.goal(env, d, state.info["task"], k)
+    camera = ego_camera(env, d)
+    centre = env.obj_pos(d)[obj]
+    half = jnp.asarray(env.obj_size)[obj]
+    bbox = cam.project_box(centre, half, env.obj_mat(d)[obj], camera)
+    uv, depth = cam.project(jnp.stack([centre, goal]), camera)
+    rot = task.rotation(state.info["task"], k)
+    return {
+        "subtask": state.info["subtask"],
+        "bbox": bbox,
+        "point": uv[0],
+        "star": uv[1],
+        "arrow": jnp.concatenate([uv[0], uv[1]]),
+        "rotation": jnp.asarray(rot, jnp.int32),
+        "visible": jnp.all(depth > 0),
+    }
+
+
+def to_sketch(env, gt: dict, clip: bool = True) -> Sketch:
+    """Validated `Sketch` of one env's `gt_arrays` (numpy or jax values, unbatched)."""
+    g = jax.tree.map(np.asarray, gt)
+    rotations = ()
+    if int(g["rotation"]) != 0:
+        rotations = (Rotation("z", "ccw" if int(g["rotation"]) > 0 else "cw", tuple(g["point"])),)
+    sketch = Sketch(
+        boxes=(tuple(g["bbox"]),),
+        points=(tuple(g["point"]),),
+        star_points=(tuple(g["star"]),),
+        arrows=(tuple(g["arrow"]),),
+        rotations=rotations,
+    )
+    return validate(sketch, env.config.image_width, env.config.image_height, clip=clip)

@@ -1,0 +1,163 @@
+"""train.main end to end on a synthetic dataset: metrics, checkpoints, exact resume after SIGKILL,
+clean stop on SIGTERM, config errors before anything compiles."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from configs import stage3
+from sketcher_jax.data import write_dataset
+from tests.data import _synthetic as synthetic
+from train.main import train
+
+STEPS = 40
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "synthetic"
+    write_dataset(path, [synthetic.episode(i) for i in range(3)])
+    return path
+
+
+def config(dataset, **overrides):
+    cfg = stage3.get_config("tiny")
+    cfg.data.path = str(dataset)
+    cfg.num_train_steps = STEPS
+    cfg.batch_size = 8  # one sample per fake CPU device (the subprocesses see the same 8 devices)
+    cfg.log_every = 1
+    cfg.checkpoint_every = 10
+    for k, v in overrides.items():
+        node = cfg
+        *parents, leaf = k.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = v
+    return cfg
+
+
+def losses(workdir):
+    rows = [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in rows}
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("ref")
+    last = train(config(dataset), workdir)
+    return workdir, last
+
+
+def test_uninterrupted_run(reference):
+    workdir, last = reference
+    ref = losses(workdir)
+    assert sorted(ref) == list(range(1, STEPS + 1))
+    assert np.mean([ref[s] for s in range(STEPS - 4, STEPS + 1)]) < np.mean([ref[s] for s in range(1, 6)])
+    for key in (
+        "loss",
+        "text_loss",
+        "action_loss",
+        "gate_accuracy",
+        "grad_norm",
+        "lr/llm",
+        "lr/expert",
+        "samples_per_s",
+        "tokens_per_s",
+        "step_time",
+        "mfu",
+    ):
+        assert key in last, key
+    assert "lr/vision" not in last  # frozen in stage 3
+    steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps[-1] == STEPS and len(steps) <= 3
+    for name in ("config.json", "model_config.json", "tokenizer.model", "norm_stats.json"):
+        assert (workdir / "assets" / name).exists(), name
+
+
+def _start(dataset, workdir):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    cmd = [
+        sys.executable,
+        "-m",
+        "train.main",
+        "--config",
+        "configs/stage3.py:tiny",
+        "--workdir",
+        str(workdir),
+        f"--config.data.path={dataset}",
+        f"--config.num_train_steps={STEPS}",
+        "--config.batch_size=8",
+        "--config.log_every=1",
+        "--config.checkpoint_every=10",
+    ]
+    return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+
+
+def _wait_for(pred, proc, timeout=300):
+    t0 = time.time()
+    while not pred():
+        if proc.poll() is not None:
+            raise AssertionError(f"trainer exited early:\n{proc.stdout.read().decode()[-3000:]}")
+        assert time.time() - t0 < timeout, "timed out"
+        time.sleep(0.02)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_resume_after_signal_gives_identical_losses(dataset, reference, tmp_path, sig):
+    ref = losses(reference[0])
+    proc = _start(dataset, tmp_path)
+    metrics = tmp_path / "metrics.jsonl"
+    _wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) >= 12, proc)
+    proc.send_signal(sig)
+    rc = proc.wait(timeout=120)
+    if sig == signal.SIGTERM:
+        assert rc == 0, proc.stdout.read().decode()[-3000:]  # saved a final checkpoint, exited cleanly
+    first = losses(tmp_path)
+    assert len(first) < STEPS
+    train(config(dataset), tmp_path)  # resumes from the latest readable checkpoint
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    resumed = {}
+    for r in rows:  # steps logged after the restart overwrite the ones lost with the kill
+        resumed[r["step"]] = r["loss"]
+    assert sorted(resumed) == list(range(1, STEPS + 1))
+    np.testing.assert_allclose(
+        [resumed[s] for s in range(1, STEPS + 1)], [ref[s] for s in range(1, STEPS + 1)], rtol=1e-6
+    )
+
+
+def test_corrupt_latest_checkpoint_falls_back(dataset, reference, tmp_path, caplog):
+    import shutil
+
+    shutil.copytree(reference[0] / "checkpoints", tmp_path / "checkpoints")
+    latest = tmp_path / "checkpoints" / str(STEPS)
+    for f in latest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "state" in str(f):
+            f.write_bytes(b"garbage")
+    last = train(config(dataset, num_train_steps=STEPS), tmp_path)
+    assert "unreadable" in caplog.text
+    assert last["step"] == STEPS  # resumed from step 30 and re-ran 31..40
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"batch_size": 6, "grad_accumulation": 4}, "multiple of grad_accumulation"),
+        ({"optimizer.frozen": ("vision", "decoder")}, "unknown groups"),
+        ({"model.remat": "sometimes"}, "remat"),
+        ({"mesh.data": 3}, "mesh"),
+        ({"batch_size": 4}, "divide over the 8 data-parallel devices"),
+        ({"data.max_len": 40}, "no room for text"),
+        ({"data.max_len": 60}, "leaves only 7 text tokens"),
+    ],
+)
+def test_config_errors(dataset, tmp_path, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        train(config(dataset, **overrides), tmp_path)
