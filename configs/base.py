@@ -22,7 +22,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.variant = variant
     c.stage = 3
     c.seed = 0
-    c.num_train_steps = 1000
+    c.num_train_steps = {"pi0": 1000, "small": 2000, "tiny": 400}[variant]
     c.num_epochs = 0  # > 0: derive num_train_steps from the dataset size (stage 3 uses 20)
     c.init_from = ""  # params-only export of the previous stage (or an imported pi0 checkpoint)
     c.tokenizer = ""  # SentencePiece model file; empty: the built-in tokenizer
@@ -41,7 +41,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.cache_dir = "~/.cache/sketcher_jax/datasets"
     c.data.tasks = ("stack_blocks", "place_a2b_left", "place_a2b_right")
     c.data.episodes_per_task = {"pi0": 200, "small": 200, "tiny": 8}[variant]
-    c.data.max_len = {"pi0": 1280, "small": 512, "tiny": 192}[variant]  # total sequence incl. images
+    c.data.max_len = {"pi0": 1280, "small": 768, "tiny": 448}[variant]  # total sequence incl. images
     c.data.num_workers = 0
     c.data.mode_balanced = True
 
@@ -50,6 +50,8 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
 
     c.optimizer = ml_collections.ConfigDict()
     c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-6, "llm": 1e-5, "expert": 1e-4})
+    if variant == "tiny":  # trained from scratch in the quickstart: the paper's fine-tuning LRs are too low
+        c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-4, "llm": 1e-3, "expert": 1e-3})
     c.optimizer.frozen = ("vision",)  # groups that get no update and no optimiser state
     c.optimizer.schedule = "constant"  # "constant" (with warmup) or "cosine"
     c.optimizer.warmup_fraction = 0.05

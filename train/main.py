@@ -85,8 +85,9 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
             raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")
 
 
-def ensure_dataset(cfg: ml_collections.ConfigDict) -> Path:
-    """The dataset to train on: `data.path`, or the built-in MJX suite generated on first use."""
+def ensure_dataset(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
+    """The dataset to train on: `data.path`, or the built-in MJX suite generated on first use
+    (rendered at the model's `image_size`, cached under `data.cache_dir`)."""
     if cfg.data.path:
         return Path(cfg.data.path).expanduser()
     from mjx_envs.generate import builtin_dataset
@@ -96,6 +97,7 @@ def ensure_dataset(cfg: ml_collections.ConfigDict) -> Path:
         episodes_per_task=cfg.data.episodes_per_task,
         cache_dir=Path(cfg.data.cache_dir).expanduser(),
         seed=cfg.seed,
+        image_size=image_size,
     )
 
 
@@ -136,8 +138,15 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
     mcfg = model_config(cfg, tokenizer)
     model = SketcherModel(mcfg)
 
-    data_path = ensure_dataset(cfg)
+    data_path = ensure_dataset(cfg, mcfg.vision.image_size)
     info = read_info(data_path)
+    for name in ("state", "action"):
+        dim = info["features"][name]["shape"][-1]
+        if dim > mcfg.action_dim:
+            raise ConfigError(
+                f"the dataset's {name} has {dim} dims, more than the model's action_dim "
+                f"{mcfg.action_dim} (variant {cfg.model.variant})"
+            )
     seq = SequenceBuilder(
         tokenizer,
         max_len=cfg.data.max_len,

@@ -42,6 +42,9 @@ NORM_STATS_FILE = "norm_stats.json"
 _ARRAYS = ("base_rgb", "wrist_rgb", "state", "action", "is_first", "is_last")
 
 
+_NPZ_LOCK = threading.Lock()
+
+
 class DatasetError(RuntimeError):
     """A dataset that is missing, incomplete or corrupt, or an episode that breaks the schema."""
 
@@ -296,7 +299,9 @@ class Episode:
     @classmethod
     def from_bytes(cls, data: bytes) -> Episode:
         try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            # np.load parses .npy headers with ast.literal_eval, which is not thread-safe in CPython 3.11
+            # ("AST constructor recursion depth mismatch" under grain's reader threads): serialise it.
+            with _NPZ_LOCK, np.load(io.BytesIO(data), allow_pickle=False) as z:
                 arrays = {k: z[k] for k in _ARRAYS}
                 meta = json.loads(z["meta"].tobytes().decode())
         except Exception as e:  # zipfile/numpy raise many types on garbage

@@ -144,7 +144,7 @@ VARIANTS: dict[str, ModelConfig] = {
         vision=siglip.TINY,
         backbone=GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=32),
         expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=32),
-        action_dim=8,
+        action_dim=16,
         action_horizon=4,
     ),
 }

@@ -161,3 +161,26 @@ def test_corrupt_latest_checkpoint_falls_back(dataset, reference, tmp_path, capl
 def test_config_errors(dataset, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         train(config(dataset, **overrides), tmp_path)
+
+
+def test_export_loads_on_any_device_count(reference, tmp_path):
+    import jax
+
+    from sketcher_jax import checkpoints, sharding
+    from sketcher_jax.models import SketcherModel
+    from train.export import export, latest_params
+
+    workdir, _ = reference
+    out = export(workdir, tmp_path / "export")
+    params, mcfg, meta = checkpoints.load_export(out)  # one device
+    assert meta["extra"]["step"] == STEPS and (out / "assets" / "tokenizer.model").exists()
+    mesh = sharding.make_mesh(data=2, fsdp=4)
+    shard = sharding.logical_sharding(SketcherModel(mcfg).abstract_params(), mesh)
+    sharded, _, _ = checkpoints.load_export(out, shardings=shard)  # eight devices, FSDP
+    trained, _ = latest_params(workdir)
+    for a, b, c in zip(jax.tree.leaves(params), jax.tree.leaves(sharded), jax.tree.leaves(trained)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    half = export(workdir, tmp_path / "bf16", bf16=True)
+    p16, m16, _ = checkpoints.load_export(half)
+    assert m16.param_dtype == "bfloat16" and all(x.dtype == jax.numpy.bfloat16 for x in jax.tree.leaves(p16))

@@ -48,6 +48,7 @@ def test_per_group_learning_rates(params):
     cfg.optimizer.clip_norm = 0.0
     cfg.optimizer.weight_decay = 0.0
     cfg.optimizer.warmup_fraction = 0.0
+    cfg.optimizer.lr.llm, cfg.optimizer.lr.expert = 1e-5, 1e-4  # the paper's stage-3 rates
     tx, _ = make_optimizer(cfg, total_steps=10)
     grads = jax.tree.map(jnp.ones_like, params)
     updates, _ = tx.update(grads, tx.init(params), params)

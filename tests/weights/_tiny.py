@@ -2,7 +2,7 @@
 
 tiny: SigLIP width 64, depth 2, mlp 128, 2 heads (head_dim 32), 16 px patches on 64 px images (16
 tokens); backbone width 64 / mlp 128, expert width 32 / mlp 64, both depth 2 with 2 query heads, 1 kv
-head, head_dim 32; vocabulary 1024; action_dim 8.
+head, head_dim 32; vocabulary 1024; action_dim 16.
 """
 
 import jax
@@ -55,16 +55,16 @@ OPENPI_TINY = {
     f"{G}/pre_attention_norm_1/scale": ((2, 32), "llm/layers/pre_attention_norm_1/scale"),
     f"{G}/pre_ffw_norm_1/scale": ((2, 32), "llm/layers/pre_ffw_norm_1/scale"),
     "PaliGemma/llm/final_norm_1/scale": ((32,), "llm/final_norm_1/scale"),
-    "state_proj/kernel": ((8, 32), "state_proj/kernel"),
+    "state_proj/kernel": ((16, 32), "state_proj/kernel"),
     "state_proj/bias": ((32,), "state_proj/bias"),
-    "action_in_proj/kernel": ((8, 32), "action_in_proj/kernel"),
+    "action_in_proj/kernel": ((16, 32), "action_in_proj/kernel"),
     "action_in_proj/bias": ((32,), "action_in_proj/bias"),
     "action_time_mlp_in/kernel": ((64, 32), "action_time_mlp_in/kernel"),
     "action_time_mlp_in/bias": ((32,), "action_time_mlp_in/bias"),
     "action_time_mlp_out/kernel": ((32, 32), "action_time_mlp_out/kernel"),
     "action_time_mlp_out/bias": ((32,), "action_time_mlp_out/bias"),
-    "action_out_proj/kernel": ((32, 8), "action_out_proj/kernel"),
-    "action_out_proj/bias": ((8,), "action_out_proj/bias"),
+    "action_out_proj/kernel": ((32, 16), "action_out_proj/kernel"),
+    "action_out_proj/bias": ((16,), "action_out_proj/bias"),
 }
 
 

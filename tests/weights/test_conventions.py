@@ -171,8 +171,8 @@ def test_action_head_mlp_on_action_and_time_with_swish():
     params = random_ours(mapping.our_abstract(TINY), seed=13)
     model = SketcherModel(TINY)
     rng = np.random.default_rng(4)
-    state = rng.normal(size=(2, 8)).astype(np.float32)
-    x_t = rng.normal(size=(2, 4, 8)).astype(np.float32)
+    state = rng.normal(size=(2, 16)).astype(np.float32)
+    x_t = rng.normal(size=(2, 4, 16)).astype(np.float32)
     t = np.array([0.25, 0.75], np.float32)
     emb, ar = nn.apply(lambda m: m.embed_suffix(state, x_t, t), model.module)({"params": params})
 

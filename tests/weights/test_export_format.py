@@ -78,7 +78,7 @@ def test_save_validates_params(tmp_path, params):
         save_export(tmp_path / "e", bad, TINY)
     msg = str(e.value)
     assert "missing leaves (1)" in msg and "state_proj/bias" in msg
-    assert "state_proj/kernel: got (9, 32), expected (8, 32)" in msg
+    assert "state_proj/kernel: got (9, 32), expected (16, 32)" in msg
     assert not (tmp_path / "e").exists()
 
 
@@ -117,8 +117,8 @@ def test_config_does_not_match_params(tmp_path, export):
         load_export(e)
     msg = str(err.value)
     assert "shape mismatches (4)" in msg
-    assert "action_in_proj/kernel: got (8, 32), expected (6, 32)" in msg
-    assert "action_out_proj/bias: got (8,), expected (6,)" in msg
+    assert "action_in_proj/kernel: got (16, 32), expected (6, 32)" in msg
+    assert "action_out_proj/bias: got (16,), expected (6,)" in msg
 
 
 def test_unknown_config_field(tmp_path, export):

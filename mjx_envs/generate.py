@@ -1,0 +1,569 @@
+"""Annotated expert demonstrations from the MJX tabletop suite, written as a sketcher episode dataset.
+
+    python -m mjx_envs.generate --task place_a2b_left [--task stack_blocks ...] --episodes 100 --out DIR \
+        [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--overwrite] [--no-progress]
+
+Why: the model trains on (ego + wrist images, proprio, action) trajectories annotated with subtasks,
+Visual Sketches and reasoning. In simulation all of that comes from ground truth, so no automatic
+annotation (`sketcher_jax.data.annotate`) is needed.
+
+How: `chunk` envs run the vectorised scripted expert under jit + vmap; one jitted step renders ego and
+wrist RGB (the JAX ray caster), reads the ground-truth sketch arrays and the subtask index, takes the
+expert's action and steps the physics. It is compiled once per (task, image size) and process and reused
+for every chunk (Python loop over steps, so a chunk stops as soon as all its envs are finished). Frame t
+holds the observation of state t and the action sent from it. An episode ends `SETTLE_STEPS` frames after
+the first successful state; episodes with a physics failure, without success within `max_steps`, or with
+an unusable ground truth are dropped (and counted). Subtasks come from the env's subtask index (steps
+after success belong to the last subtask); each sketch is the ground truth at its subtask's first step;
+reasoning comes from templates grounded in the object colours and the subtask texts.
+
+Determinism: episode i of a task depends only on (seed, task, i) (its env key is folded in, its text
+paraphrases come from a numpy generator seeded likewise), so the same seed gives identical arrays.
+On CPU keep `chunk` <= 32 (a vmapped batch of 64 envs hangs in XLA's CPU runtime with jax 0.10.2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import hashlib
+import json
+import logging
+import os
+import re
+import sys
+import time
+import zlib
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mjx_envs
+from mjx_envs import expert, scene, sketch_gt
+from sketcher_jax.data.annotate import _DONE, _DONE_NONE, _RECALL, _SCENE, ObjectInfo, _region, _scene_list
+from sketcher_jax.data.episodes import Annotation, DatasetError, Episode, Subtask, read_info, write_dataset
+from sketcher_jax.sketch import SketchError
+
+log = logging.getLogger(__name__)
+
+SETTLE_STEPS = 4  # frames kept after the first successful state (the gripper opening / retreating)
+GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the episodes change
+
+
+# -- compiled rollout ---------------------------------------------------------------------------------
+
+
+@functools.cache
+def _rollout_fns(task: str, image_size: int):
+    """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process.
+
+    jit caches per input shape, so every chunk size compiles once and is reused afterwards.
+    """
+    from mjx_envs.render import Renderer
+
+    env = mjx_envs.make(task, image_width=image_size, image_height=image_size)
+    renderer = Renderer(
+        env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
+    )
+    nsub = env.task.num_subtasks
+
+    def reset_one(rng):
+        s = env.reset(rng)
+        return s, expert.init(env, s)
+
+    def step_one(s, es):
+        """Record state t (images, proprio, GT) and the expert's action a_t, then step to t + 1."""
+        images = renderer.render(s.data)
+        gt = sketch_gt.gt_arrays(env, s)
+        k = jnp.minimum(s.info["subtask"], nsub - 1)
+        obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
+        action, es = expert.act(env, s, es)
+        nxt = env.step(s, action)
+        rec = {
+            "base_rgb": images[scene.EGO_CAMERA]["rgb"],
+            "wrist_rgb": images[scene.WRIST_CAMERA]["rgb"],
+            "state": s.obs["state"],
+            "action": action,
+            "subtask": s.info["subtask"],
+            "obj": jnp.asarray(obj, jnp.int32),
+            "failed": nxt.info["failed"],  # the step from t blew up
+            **{f"gt_{key}": v for key, v in gt.items() if key != "subtask"},
+        }
+        return nxt, es, rec
+
+    return env, renderer, jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+
+
+def _episode_keys(seed: int, task: str, start: int, count: int) -> jax.Array:
+    """u32[count, 2] env keys of episodes start .. start + count - 1: each depends on (seed, task, i) only."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(task.encode()) & 0x7FFFFFFF)
+    return jnp.stack([jax.random.fold_in(base, i) for i in range(start, start + count)])
+
+
+# -- reasoning templates ------------------------------------------------------------------------------
+
+_WHY_SINGLE = (
+    "doing that completes the whole task.",
+    "this single step is all the task needs.",
+    "once it is done the instruction is satisfied.",
+)
+_WHY_FIRST = (
+    "it comes first because the later steps build on it.",
+    "this has to happen first so that the rest can follow.",
+    "the order of the task starts with this step.",
+)
+_WHY_MIDDLE = (
+    "the previous step is in place, so this one can follow.",
+    "it is the next step of the task now that the last one is done.",
+)
+_WHY_LAST = (
+    "it is the last step left to finish the task.",
+    "only this step remains to complete the instruction.",
+    "after it the task is complete.",
+)
+_NEXT = (
+    "Next I should {next}: {why}",
+    "Now I will {next}; {why}",
+    "So the next step is to {next}, because {why}",
+)
+_SPATIAL = (
+    "The box marks the {target} where it is now, in the {region} of the image; the point on it is where I "
+    "grasp it, the star marks where it has to go ({goal}), and the arrow shows the motion from the grasp "
+    "point to the star.",
+    "I outline the {target} with a box ({region} of the image), put a point where to grasp it and a star "
+    "at its goal, {goal}; the arrow from point to star is the path to move it along.",
+    "The {target} is in the {region} of the image, so the box goes around it and the grasp point sits at "
+    "its centre; the star marks its goal, {goal}, and the arrow joins the two.",
+)
+_SPATIAL_IN_PLACE = (  # rotations: the object turns where it stands (star on the grasp point, no motion)
+    "The box marks the {target} in the {region} of the image and the point is where I grasp it; it stays "
+    "where it is, so the star sits on the grasp point, and the rotation arrow says to turn it 90 degrees "
+    "{way} as seen from above.",
+    "I box the {target} ({region} of the image) and mark its grasp point; its goal is the same spot, so the "
+    "star and the arrow collapse onto that point, and the curved arrow shows the quarter turn {way}.",
+)
+_ROTATION = (
+    " The rotation arrow says to turn it 90 degrees {way} as seen from above.",
+    " The curved arrow at the grasp point marks the quarter turn {way}.",
+)
+
+
+def _objects(env) -> list[ObjectInfo]:
+    """How the reasoning names each object of the scene ("red block", "blue bar")."""
+    return [ObjectInfo("bar" if b.length else "block", b.color) for b in env.scene_config.blocks]
+
+
+def _goal_phrase(env, tvars: dict, k: int) -> str:
+    """Where subtask k's object must end up, in words ("on top of the red block")."""
+    task, objects = env.task, _objects(env)
+    objs = [int(o) for o in np.asarray(tvars["objs"])]
+    if task.name == "stack_blocks":
+        return f"on top of the {objects[objs[k]].label}"
+    if task.name.startswith("place_a2b"):
+        return f"to the {task.word} of the {objects[objs[1]].label}"
+    if task.name == "rotate_object":
+        return "back where it stands now"
+    return "at its goal"
+
+
+def _reasoning(env, tvars, k: int, texts: Sequence[str], instruction: str, gt: dict, obj: int, rng):
+    """(temporal, spatial) reasoning of subtask k: recall, scene, last completed subtask, why this one;
+    and why each sketch primitive (box, grasp point, goal star, arrow, rotation)."""
+    pick = lambda options: options[int(rng.integers(len(options)))]  # noqa: E731
+    objects, nsub = _objects(env), len(texts)
+    why = pick(
+        _WHY_SINGLE if nsub == 1 else _WHY_FIRST if k == 0 else _WHY_LAST if k == nsub - 1 else _WHY_MIDDLE
+    )
+    temporal = " ".join(
+        [
+            pick(_RECALL).format(instruction=instruction.strip().rstrip(".")),
+            pick(_SCENE).format(objects=_scene_list(objects)),
+            pick(_DONE_NONE) if k == 0 else pick(_DONE).format(last=texts[k - 1]),
+            pick(_NEXT).format(next=texts[k], why=why),
+        ]
+    )
+    size = env.config.image_width, env.config.image_height
+    region = _region(*(float(v) for v in gt["point"]), *size)
+    rot, target = int(gt["rotation"]), objects[obj].label
+    way = "counter-clockwise" if rot > 0 else "clockwise"
+    if rot and np.allclose(gt["point"], gt["star"], atol=1.0):
+        return temporal, pick(_SPATIAL_IN_PLACE).format(target=target, region=region, way=way)
+    spatial = pick(_SPATIAL).format(target=target, region=region, goal=_goal_phrase(env, tvars, k))
+    if rot:
+        spatial += pick(_ROTATION).format(way=way)
+    return temporal, spatial
+
+
+# -- episodes -----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class GenerationStats:
+    """Counts of one task's generation: requested, kept, dropped by reason, frames kept, seconds."""
+
+    task: str
+    requested: int = 0
+    kept: int = 0
+    physics_failure: int = 0
+    no_success: int = 0
+    bad_ground_truth: int = 0
+    steps: int = 0
+    compile_s: float = 0.0
+    seconds: float = 0.0
+
+    @property
+    def dropped(self) -> int:
+        return self.physics_failure + self.no_success + self.bad_ground_truth
+
+    def summary(self) -> str:
+        per_ep = self.seconds / max(self.requested, 1)
+        return (
+            f"{self.task}: kept {self.kept}/{self.requested} episodes (dropped {self.dropped}: "
+            f"{self.physics_failure} physics failure, {self.no_success} no success, "
+            f"{self.bad_ground_truth} bad ground truth), {self.steps} steps, {self.seconds:.1f} s "
+            f"({per_ep:.2f} s/episode, first compile {self.compile_s:.1f} s)"
+        )
+
+
+def _integer_pixels(gt: dict) -> dict:
+    """GT sketch arrays on integer pixels (the sketch is a text target: short numbers, as annotate's):
+    the box grows outwards to whole pixels, points round, and the arrow keeps its ends on the points."""
+    g = dict(gt)
+    x1, y1, x2, y2 = (float(v) for v in np.asarray(gt["bbox"]))
+    g["bbox"] = np.array(
+        [np.floor(x1), np.floor(y1), max(np.ceil(x2), np.floor(x1) + 1), max(np.ceil(y2), np.floor(y1) + 1)],
+        np.float32,
+    )
+    g["point"], g["star"] = np.round(np.asarray(gt["point"])), np.round(np.asarray(gt["star"]))
+    g["arrow"] = np.concatenate([g["point"], g["star"]])
+    return g
+
+
+def _build_episode(env, rec: dict, b: int, T: int, tvars: dict, ep_rng) -> Episode | None:
+    """Episode b of a chunk's records ([B, steps, ...] numpy) cut to T frames; None if its GT is unusable."""
+    sub = rec["subtask"][b, :T]
+    nsub = env.task.num_subtasks
+    starts = [int(np.argmax(sub >= k)) if np.any(sub >= k) else None for k in range(nsub)]
+    if any(s is None for s in starts) or starts[0] != 0 or any(a >= c for a, c in zip(starts, starts[1:])):
+        return None
+    instruction = env.instruction(tvars, int(ep_rng.integers(1 << 30)))
+    texts = [env.subtask_text(tvars, k) for k in range(nsub)]
+    ends = [*starts[1:], T]
+    subtasks = []
+    for k, (start, end) in enumerate(zip(starts, ends)):
+        gt = {key[3:]: rec[key][b, start] for key in rec if key.startswith("gt_")}
+        if not bool(gt["visible"]):
+            return None
+        try:
+            sketch = sketch_gt.to_sketch(env, _integer_pixels(gt)).to_json()
+        except SketchError:
+            return None
+        temporal, spatial = _reasoning(
+            env, tvars, k, texts, instruction, gt, int(rec["obj"][b, start]), ep_rng
+        )
+        subtasks.append(Subtask(start, end, texts[k], sketch, temporal=temporal, spatial=spatial))
+    return Episode(
+        base_rgb=rec["base_rgb"][b, :T],
+        wrist_rgb=rec["wrist_rgb"][b, :T],
+        state=rec["state"][b, :T],
+        action=rec["action"][b, :T],
+        language_instruction=instruction,
+        annotation=Annotation(subtasks=tuple(subtasks)),
+    )
+
+
+def iter_episodes(
+    task: str,
+    num_episodes: int,
+    *,
+    seed: int,
+    image_size: int = 224,
+    chunk: int = 16,
+    max_steps: int | None = None,
+    progress: bool = True,
+    stats: GenerationStats | None = None,
+) -> Iterator[Episode]:
+    """Generates lazily (chunk by chunk) what `generate_episodes` returns; fills `stats` on the way.
+
+    Streaming lets `write_dataset` consume the episodes without holding a whole dataset in memory, and
+    an error raised here aborts the dataset write (its temporary directory is removed).
+    """
+    if task not in mjx_envs.TASKS:
+        raise ValueError(f"unknown task {task!r}; available tasks: {', '.join(sorted(mjx_envs.TASKS))}")
+    if num_episodes < 1 or chunk < 1 or image_size < 8:
+        raise ValueError(
+            f"need num_episodes >= 1, chunk >= 1, image_size >= 8; got {num_episodes}, {chunk}, {image_size}"
+        )
+    stats = stats if stats is not None else GenerationStats(task)
+    stats.requested += num_episodes
+    t_start = time.perf_counter()
+    env, _, reset, step = _rollout_fns(task, int(image_size))
+    max_steps = int(max_steps or env.task.max_steps)
+    chunk = min(chunk, num_episodes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=num_episodes, desc=f"{task} @{image_size}px", unit="ep", file=sys.stderr)
+    try:
+        for c0 in range(0, num_episodes, chunk):
+            n = min(chunk, num_episodes - c0)
+            keys = _episode_keys(seed, task, c0, n)
+            keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], chunk - n, axis=0)])  # pad the last chunk
+            t0 = time.perf_counter()
+            state, es = reset(keys)
+            records = []
+            for t in range(max_steps):
+                state, es, rec = step(state, es)
+                records.append(rec)
+                if t == 0 and c0 == 0 and not stats.compile_s:
+                    jax.block_until_ready(rec)
+                    stats.compile_s = time.perf_counter() - t0
+                succ, failed = np.asarray(state.info["success_step"]), np.asarray(state.info["failed"])
+                if np.all(failed | ((succ >= 0) & (t >= succ + SETTLE_STEPS))):
+                    break
+                if bar is not None and t % 5 == 0:
+                    bar.set_postfix(step=t, refresh=False)
+            rec = {k: np.stack([np.asarray(r[k]) for r in records], axis=1) for k in records[0]}
+            tvars_all = jax.tree.map(np.asarray, state.info["task"])
+            nframes = rec["subtask"].shape[1]
+            for b in range(n):
+                i = c0 + b
+                ep_rng = np.random.default_rng([seed, zlib.crc32(task.encode()), i])
+                j = int(succ[b])
+                if j < 0 or j >= nframes:
+                    stats.no_success += int(not failed[b])
+                    stats.physics_failure += int(failed[b])
+                    continue
+                T = min(j + 1 + SETTLE_STEPS, nframes)
+                if np.any(rec["failed"][b, :T]):
+                    stats.physics_failure += 1
+                    continue
+                tvars = jax.tree.map(lambda x, b=b: x[b], tvars_all)
+                ep = _build_episode(env, rec, b, T, tvars, ep_rng)
+                if ep is None:
+                    stats.bad_ground_truth += 1
+                    continue
+                stats.kept += 1
+                stats.steps += T
+                yield ep
+            if bar is not None:
+                bar.update(n)
+                bar.set_postfix(kept=stats.kept, dropped=stats.dropped, refresh=True)
+    finally:
+        if bar is not None:
+            bar.close()
+        stats.seconds += time.perf_counter() - t_start
+
+
+def generate_episodes(
+    task: str,
+    num_episodes: int,
+    *,
+    seed: int,
+    image_size: int = 224,
+    chunk: int = 16,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> list[Episode]:
+    """`num_episodes` expert rollouts of `task` as annotated `Episode`s, minus the dropped ones.
+
+    Images are `image_size` square (ego = base_rgb, the sketch frame; wrist = wrist_rgb); `chunk` envs
+    run per compiled batch; `max_steps` defaults to the task's. Same arguments -> identical episodes.
+    """
+    stats = GenerationStats(task)
+    episodes = list(
+        iter_episodes(
+            task,
+            num_episodes,
+            seed=seed,
+            image_size=image_size,
+            chunk=chunk,
+            max_steps=max_steps,
+            progress=progress,
+            stats=stats,
+        )
+    )
+    log.info(stats.summary())
+    if stats.dropped:
+        log.warning("%s: dropped %d of %d episodes", task, stats.dropped, num_episodes)
+    return episodes
+
+
+# -- datasets -----------------------------------------------------------------------------------------
+
+
+def write_generated(
+    out: str | os.PathLike,
+    tasks: Sequence[str],
+    episodes_per_task: int,
+    *,
+    seed: int,
+    image_size: int = 224,
+    chunk: int = 16,
+    max_steps: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+    name: str = "",
+) -> tuple[dict, list[GenerationStats]]:
+    """Generates every task's episodes into one dataset at `out`, streamed and written atomically.
+
+    Returns (dataset info, per-task stats). Any error (bad task, generation failure, nothing kept,
+    interrupt) leaves no dataset behind: `write_dataset` renames its temporary directory only at the end.
+    """
+    for t in tasks:
+        if t not in mjx_envs.TASKS:
+            raise ValueError(f"unknown task {t!r}; available tasks: {', '.join(sorted(mjx_envs.TASKS))}")
+    if not tasks:
+        raise ValueError("no tasks given")
+    all_stats = [GenerationStats(t) for t in tasks]
+
+    def stream():
+        for t, st in zip(tasks, all_stats):
+            yield from iter_episodes(
+                t,
+                episodes_per_task,
+                seed=seed,
+                image_size=image_size,
+                chunk=chunk,
+                max_steps=max_steps,
+                progress=progress,
+                stats=st,
+            )
+            log.info(st.summary())
+
+    info = write_dataset(out, stream(), overwrite=overwrite, name=name or "mjx_" + "+".join(tasks))
+    return info, all_stats
+
+
+def builtin_dataset(
+    tasks: tuple[str, ...],
+    episodes_per_task: int,
+    cache_dir: Path,
+    seed: int,
+    image_size: int = 64,
+    *,
+    chunk: int = 16,
+    progress: bool = True,
+) -> Path:
+    """The built-in MJX dataset for training: cache_dir/<key>, generated on first use, reused after.
+
+    The key names tasks, episodes per task, seed and image size, plus a short hash of those and
+    `GENERATOR_VERSION` (so a generator change never reuses stale episodes). A cached directory that does
+    not read back (`read_info`) is regenerated.
+    """
+    tasks = tuple(tasks)
+    spec = {
+        "tasks": list(tasks),
+        "episodes": episodes_per_task,
+        "seed": seed,
+        "image_size": image_size,
+        "version": GENERATOR_VERSION,
+        "settle": SETTLE_STEPS,
+    }
+    digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:8]
+    readable = re.sub(r"[^A-Za-z0-9_.+-]", "_", "+".join(tasks))[:80]
+    path = (
+        Path(cache_dir).expanduser() / f"mjx_{readable}_e{episodes_per_task}_s{seed}_px{image_size}_{digest}"
+    )
+    try:
+        info = read_info(path)
+        log.info(
+            "builtin dataset: reusing %s (%d episodes, %d steps)",
+            path,
+            info["num_episodes"],
+            info.get("num_steps", -1),
+        )
+        return path
+    except DatasetError as e:
+        if path.exists():
+            log.warning("builtin dataset: %s does not read back (%s); regenerating it", path, e)
+    log.info(
+        "builtin dataset: generating %d episodes x %s at %d px (seed %d) into %s",
+        episodes_per_task,
+        ",".join(tasks),
+        image_size,
+        seed,
+        path,
+    )
+    t0 = time.perf_counter()
+    try:
+        info, stats = write_generated(
+            path,
+            tasks,
+            episodes_per_task,
+            seed=seed,
+            image_size=image_size,
+            chunk=chunk,
+            overwrite=path.exists(),
+            progress=progress,
+            name=path.name,
+        )
+    except OSError as e:
+        # Another process may have finished the same dataset first (then our final rename fails).
+        try:
+            read_info(path)
+        except DatasetError:
+            raise e from None
+        log.info("builtin dataset: %s was written concurrently; reusing it", path)
+        return path
+    log.info(
+        "builtin dataset: wrote %s: %d episodes, %d steps in %.0f s",
+        path,
+        info["num_episodes"],
+        info["num_steps"],
+        time.perf_counter() - t0,
+    )
+    return path
+
+
+# -- CLI ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--task", action="append", required=True, help=f"repeatable; one of {sorted(mjx_envs.TASKS)}"
+    )
+    p.add_argument("--episodes", type=int, required=True, help="episodes to roll out per task")
+    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
+    p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the task's)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")  # summary: print
+    for t in a.task:
+        if t not in mjx_envs.TASKS:
+            p.error(f"unknown task {t!r}; available: {', '.join(sorted(mjx_envs.TASKS))}")
+    if os.path.exists(a.out) and not a.overwrite:
+        p.error(f"{a.out} exists (pass --overwrite to replace it)")
+    t0 = time.perf_counter()
+    info, stats = write_generated(
+        a.out,
+        a.task,
+        a.episodes,
+        seed=a.seed,
+        image_size=a.image_size,
+        chunk=a.chunk,
+        max_steps=a.max_steps,
+        overwrite=a.overwrite,
+        progress=not a.no_progress,
+    )
+    for st in stats:
+        print(st.summary())
+    print(
+        f"wrote {info['num_episodes']} episodes ({info['num_steps']} steps) to {a.out} "
+        f"in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,176 @@
+"""mjx_envs.generate on CPU: shapes, GT annotation, determinism, CLI dataset, builtin dataset cache.
+
+Kept fast: one task (place_a2b_left, ~40 steps), 2 episodes, 32 px, chunk 2, so the batched
+record-and-step function compiles once per process and every later rollout takes about a second.
+"""
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import mjx_envs
+from mjx_envs import generate, sketch_gt
+from mjx_envs.env import ACTION_DIM, PROPRIO_DIM
+from sketcher_jax.data import EpisodeReader, read_info
+from sketcher_jax.sketch import parse, validate
+
+TASK, N, SIZE, CHUNK, SEED = "place_a2b_left", 2, 32, 2, 3
+KW = dict(seed=SEED, image_size=SIZE, chunk=CHUNK, progress=False)
+ARRAYS = ("base_rgb", "wrist_rgb", "state", "action")
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    eps = generate.generate_episodes(TASK, N, **KW)
+    assert len(eps) == N, "the expert should solve every seed of place_a2b_left"
+    return eps
+
+
+def _same(a, b):
+    for k in ARRAYS:
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    assert a.language_instruction == b.language_instruction
+    assert a.annotation == b.annotation
+
+
+def test_shapes_annotation_sketches_and_text(episodes):
+    env = mjx_envs.make(TASK)
+    for ep in episodes:
+        T = ep.num_steps
+        assert SIZE < T <= env.task.max_steps
+        assert ep.base_rgb.shape == ep.wrist_rgb.shape == (T, SIZE, SIZE, 3)
+        assert ep.base_rgb.dtype == ep.wrist_rgb.dtype == np.uint8
+        assert ep.base_rgb.std() > 5 and ep.wrist_rgb.std() > 5  # rendered, not blank
+        assert ep.state.shape == (T, PROPRIO_DIM) and ep.action.shape == (T, ACTION_DIM)
+        assert np.all(np.isfinite(ep.state)) and np.all(np.isfinite(ep.action))
+        assert ep.action[:, 4].max() == 1.0 and ep.action[-1, 4] == 0.0  # grasped, then released
+        assert ep.language_instruction.strip()
+        subs = ep.annotation.subtasks
+        assert len(subs) == env.task.num_subtasks
+        assert subs[0].start == 0 and subs[-1].end == T
+        assert all(a.end == b.start for a, b in zip(subs, subs[1:]))
+        ep.annotation.check(T)
+        for s in subs:
+            assert s.text.startswith("place the ") and "to the left of the" in s.text
+            assert s.temporal.strip() and s.spatial.strip()
+            assert ep.language_instruction in s.temporal and s.text in s.temporal
+            sk = validate(parse(s.sketch), SIZE, SIZE)
+            assert len(sk.boxes) == len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
+            (x1, y1, x2, y2), (px, py) = sk.boxes[0], sk.points[0]
+            assert x1 <= px <= x2 and y1 <= py <= y2  # grasp point on the target's box
+            assert sk.arrows[0] == (*sk.points[0], *sk.star_points[0])
+            assert all(float(v).is_integer() for v in sk.boxes[0] + sk.points[0] + sk.star_points[0])
+            colour = s.text.split()[2]  # "place the <colour> block ..."
+            assert colour in s.spatial
+    assert not np.array_equal(episodes[0].base_rgb[0], episodes[1].base_rgb[0])  # different seeds
+
+
+def test_boundaries_and_sketch_match_the_env(episodes):
+    """Replays the same keys through the cached compiled step: subtask starts = the env's subtask index
+    changes, the episode ends SETTLE_STEPS after success, the sketch is the GT at the subtask start."""
+    env, _, reset, step = generate._rollout_fns(TASK, SIZE)
+    state, es = reset(generate._episode_keys(SEED, TASK, 0, N))
+    subs, gts = [], []
+    for _ in range(env.task.max_steps):
+        state, es, rec = step(state, es)
+        subs.append(np.asarray(rec["subtask"]))
+        gts.append({k[3:]: np.asarray(v) for k, v in rec.items() if k.startswith("gt_")})
+    succ = np.asarray(state.info["success_step"])
+    for b, ep in enumerate(episodes):
+        assert ep.num_steps == succ[b] + 1 + generate.SETTLE_STEPS
+        sub = np.array([s[b] for s in subs])
+        for k, s in enumerate(ep.annotation.subtasks):
+            assert s.start == int(np.argmax(sub >= k))
+            gt = generate._integer_pixels(jax.tree.map(lambda x, b=b: x[b], gts[s.start]))
+            assert parse(s.sketch) == sketch_gt.to_sketch(env, gt)
+        assert sub[succ[b]] == env.task.num_subtasks
+
+
+def test_multi_subtask_annotation_from_subtask_index():
+    """Two subtasks (stack_blocks, host side only, nothing compiled): starts at the index changes, steps
+    after success go to the last subtask, temporal reasoning names the completed subtask."""
+    env = mjx_envs.make("stack_blocks", image_width=SIZE, image_height=SIZE)
+    T, sub = 9, np.array([0, 0, 0, 1, 1, 1, 2, 2, 2])
+    rec = {
+        "base_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
+        "wrist_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
+        "state": np.zeros((1, T, PROPRIO_DIM), np.float32),
+        "action": np.zeros((1, T, ACTION_DIM), np.float32),
+        "subtask": sub[None],
+        "obj": np.full((1, T), 1),
+        "gt_bbox": np.tile([4.2, 5.5, 9.7, 12.1], (1, T, 1)),
+        "gt_point": np.tile([7.0, 8.4], (1, T, 1)),
+        "gt_star": np.tile([20.6, 3.0], (1, T, 1)),
+        "gt_arrow": np.tile([7.0, 8.4, 20.6, 3.0], (1, T, 1)),
+        "gt_rotation": np.zeros((1, T), np.int32),
+        "gt_visible": np.ones((1, T), bool),
+    }
+    tvars = {"objs": np.array([0, 1, 2]), "perm": np.arange(4)}
+    ep = generate._build_episode(env, rec, 0, T, tvars, np.random.default_rng(0))
+    (a, b) = ep.annotation.subtasks
+    assert (a.start, a.end, b.start, b.end) == (0, 3, 3, T)
+    assert (a.text, b.text) == tuple(env.subtask_text(tvars, k) for k in range(2))
+    assert a.text in b.temporal and "red block" in a.spatial and "green block" in b.spatial
+    assert parse(a.sketch).boxes == ((4, 5, 10, 13),)
+    rec["gt_visible"][0, 3] = False  # the GT at a subtask start is unusable -> episode dropped
+    assert generate._build_episode(env, rec, 0, T, tvars, np.random.default_rng(0)) is None
+
+
+def test_same_seed_identical_arrays(episodes):
+    again = generate.generate_episodes(TASK, N, **KW)
+    assert len(again) == N
+    for a, b in zip(episodes, again):
+        _same(a, b)
+
+
+def test_cli_writes_a_readable_dataset(episodes, tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["--task", TASK, "--episodes", str(N), "--out", str(out), "--seed", str(SEED)]
+    args += ["--image-size", str(SIZE), "--chunk", str(CHUNK), "--no-progress"]
+    assert generate.main(args) == 0
+    assert f"kept {N}/{N}" in capsys.readouterr().out
+    reader = EpisodeReader(out)
+    assert len(reader) == N and reader.norm_stats() is not None
+    for a, b in zip(episodes, reader):
+        _same(a, b)
+    with pytest.raises(SystemExit):  # exists, no --overwrite
+        generate.main(args)
+
+
+def test_generation_error_leaves_no_dataset(episodes, tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        yield episodes[0]
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(generate, "iter_episodes", broken)
+    with pytest.raises(RuntimeError, match="boom"):
+        generate.write_generated(tmp_path / "ds", [TASK], N, seed=SEED, image_size=SIZE, progress=False)
+    assert os.listdir(tmp_path) == []  # neither the dataset nor its temporary directory
+
+
+def test_builtin_dataset_is_cached(episodes, tmp_path, monkeypatch):
+    kw = dict(tasks=(TASK,), episodes_per_task=N, cache_dir=tmp_path, seed=SEED, image_size=SIZE)
+    path = generate.builtin_dataset(**kw, chunk=CHUNK, progress=False)
+    assert path.parent == tmp_path and f"px{SIZE}" in path.name and TASK in path.name
+    assert read_info(path)["num_episodes"] == N
+    _same(EpisodeReader(path)[1], episodes[1])
+    mtime = os.stat(path / "dataset_info.json").st_mtime_ns
+
+    def no_regeneration(*args, **kwargs):
+        raise AssertionError("the cached dataset should have been reused")
+
+    monkeypatch.setattr(generate, "iter_episodes", no_regeneration)
+    assert generate.builtin_dataset(**kw, chunk=CHUNK, progress=False) == path
+    assert os.stat(path / "dataset_info.json").st_mtime_ns == mtime
+
+
+def test_rotation_reasoning_explains_the_turn():
+    env = mjx_envs.make("rotate_object", image_width=SIZE, image_height=SIZE)
+    tvars = {"objs": np.array([1]), "dir": np.array(-1.0), "perm": np.arange(4)}
+    texts = [env.subtask_text(tvars, 0)]
+    gt = {"point": np.array([10.0, 12.0]), "star": np.array([10.0, 12.0]), "rotation": np.array(-1)}
+    temporal, spatial = generate._reasoning(env, tvars, 0, texts, "turn it", gt, 1, np.random.default_rng(0))
+    assert "blue bar" in spatial and "clockwise" in spatial and "counter" not in spatial
+    assert texts[0] in temporal and "turn it" in temporal
