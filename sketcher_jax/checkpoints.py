@@ -44,17 +44,19 @@ class ExportError(ValueError):
     """A directory that is not a (valid) export, or params that do not fit the config."""
 
 
-def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+def flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts -> {'a/b/c': leaf} (the path convention of exports and the weights mapping)."""
     out = {}
     for k, v in tree.items():
         if isinstance(v, Mapping):
-            out.update(_flatten(v, f"{prefix}{k}/"))
+            out.update(flatten(v, f"{prefix}{k}/"))
         else:
             out[f"{prefix}{k}"] = v
     return out
 
 
-def _unflatten(flat: Mapping[str, Any]) -> dict:
+def unflatten(flat: Mapping[str, Any]) -> dict:
+    """{'a/b/c': leaf} -> nested dicts; inverse of `flatten`."""
     out: dict = {}
     for path, v in flat.items():
         node = out
@@ -71,7 +73,7 @@ def _expected(model_config: ModelConfig) -> tuple[tuple[str, jax.ShapeDtypeStruc
 
     from sketcher_jax.models.model import SketcherModel
 
-    return tuple(_flatten(nn.unbox(SketcherModel(model_config).abstract_params())).items())
+    return tuple(flatten(nn.unbox(SketcherModel(model_config).abstract_params())).items())
 
 
 def expected_params(model_config: ModelConfig) -> dict[str, jax.ShapeDtypeStruct]:
@@ -118,7 +120,7 @@ def save_export(
     """Writes an export of `params` (validated against `model_config`) to `path`, atomically.
     `extra` (JSON-serialisable) is stored as metadata["extra"]. Returns the absolute path."""
     path = Path(path).absolute()
-    flat = _flatten(params)
+    flat = flatten(params)
     check_params(flat, model_config)
     metadata = {
         "format": FORMAT,
@@ -138,7 +140,7 @@ def save_export(
     try:
         tmp.mkdir()
         with ocp.StandardCheckpointer() as ckptr:
-            ckptr.save(tmp / PARAMS_DIR, _unflatten(flat))
+            ckptr.save(tmp / PARAMS_DIR, unflatten(flat))
             ckptr.wait_until_finished()
         (tmp / CONFIG_FILE).write_text(json.dumps(model_config.to_dict(), indent=1, sort_keys=True))
         (tmp / METADATA_FILE).write_text(meta_text)
@@ -197,7 +199,7 @@ def _tree_metadata(params_dir: Path) -> dict[str, Any]:
     md = getattr(md, "tree", md)
     if not isinstance(md, Mapping):
         raise ExportError(f"corrupt params checkpoint {params_dir}: no tree metadata")
-    return _flatten(md)
+    return flatten(md)
 
 
 def load_export(path: str | os.PathLike, *, shardings: Any = None) -> tuple[dict, ModelConfig, dict]:
@@ -216,13 +218,13 @@ def load_export(path: str | os.PathLike, *, shardings: Any = None) -> tuple[dict
     if isinstance(shardings, jax.sharding.Sharding):
         flat_sh = dict.fromkeys(want, shardings)
     else:
-        flat_sh = _flatten(shardings)
+        flat_sh = flatten(shardings)
         if set(flat_sh) != set(want):
             raise ExportError(
                 "shardings do not match the params: missing "
                 f"{sorted(set(want) - set(flat_sh))}, unexpected {sorted(set(flat_sh) - set(want))}"
             )
-    target = _unflatten(
+    target = unflatten(
         {p: jax.ShapeDtypeStruct(w.shape, w.dtype, sharding=flat_sh[p]) for p, w in want.items()}
     )
     try:

@@ -58,6 +58,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 
+from sketcher_jax.checkpoints import flatten, unflatten
 from sketcher_jax.models.config import ModelConfig
 from sketcher_jax.models.model import SketcherModel
 
@@ -194,30 +195,6 @@ BY_OPENPI: dict[str, Entry] = {e.openpi: e for e in TABLE}
 
 
 # -- flat trees ------------------------------------------------------------------------------------------
-
-
-def flatten(tree: Mapping, prefix: str = "") -> Flat:
-    """Nested dicts -> {'a/b/c': leaf}."""
-    out: Flat = {}
-    for k, v in tree.items():
-        path = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(flatten(v, path + "/"))
-        else:
-            out[path] = v
-    return out
-
-
-def unflatten(flat: Mapping[str, Any]) -> dict:
-    """{'a/b/c': leaf} -> nested dicts."""
-    out: dict = {}
-    for path, v in flat.items():
-        node = out
-        *parents, last = path.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[last] = v
-    return out
 
 
 def strip_nnx_value(flat: Flat) -> Flat:

@@ -184,3 +184,15 @@ def test_export_loads_on_any_device_count(reference, tmp_path):
     half = export(workdir, tmp_path / "bf16", bf16=True)
     p16, m16, _ = checkpoints.load_export(half)
     assert m16.param_dtype == "bfloat16" and all(x.dtype == jax.numpy.bfloat16 for x in jax.tree.leaves(p16))
+
+
+def test_init_from_an_export(dataset, reference, tmp_path):
+    """`--config.init_from` starts from exported (e.g. imported openpi) weights: the first loss is the
+    trained model's, not a fresh init's."""
+    from train.export import export
+
+    out = export(reference[0], tmp_path / "export")
+    train(config(dataset, init_from=str(out), num_train_steps=2), tmp_path / "run")
+    first = losses(tmp_path / "run")[1]
+    ref = losses(reference[0])
+    assert first < 0.8 * ref[1], (first, ref[1], ref[STEPS])
