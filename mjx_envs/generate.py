@@ -44,7 +44,15 @@ import numpy as np
 
 import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
-from sketcher_jax.data.annotate import _DONE, _DONE_NONE, _RECALL, _SCENE, ObjectInfo, _region, _scene_list
+from sketcher_jax.data.annotate import (
+    DONE_NONE_TEMPLATES,
+    DONE_TEMPLATES,
+    RECALL_TEMPLATES,
+    SCENE_TEMPLATES,
+    ObjectInfo,
+    region_name,
+    scene_list,
+)
 from sketcher_jax.data.episodes import Annotation, DatasetError, Episode, Subtask, read_info, write_dataset
 from sketcher_jax.sketch import SketchError
 
@@ -180,14 +188,14 @@ def _reasoning(env, tvars, k: int, texts: Sequence[str], instruction: str, gt: d
     )
     temporal = " ".join(
         [
-            pick(_RECALL).format(instruction=instruction.strip().rstrip(".")),
-            pick(_SCENE).format(objects=_scene_list(objects)),
-            pick(_DONE_NONE) if k == 0 else pick(_DONE).format(last=texts[k - 1]),
+            pick(RECALL_TEMPLATES).format(instruction=instruction.strip().rstrip(".")),
+            pick(SCENE_TEMPLATES).format(objects=scene_list(objects)),
+            pick(DONE_NONE_TEMPLATES) if k == 0 else pick(DONE_TEMPLATES).format(last=texts[k - 1]),
             pick(_NEXT).format(next=texts[k], why=why),
         ]
     )
     size = env.config.image_width, env.config.image_height
-    region = _region(*(float(v) for v in gt["point"]), *size)
+    region = region_name(*(float(v) for v in gt["point"]), *size)
     rot, target = int(gt["rotation"]), objects[obj].label
     way = "counter-clockwise" if rot > 0 else "clockwise"
     if rot and np.allclose(gt["point"], gt["star"], atol=1.0):

@@ -169,22 +169,22 @@ def make_sketch(box: Sequence[float], start: Sequence[float], goal: Sequence[flo
 
 # -- 4. reasoning text --------------------------------------------------------------------------------
 
-_RECALL = (
+RECALL_TEMPLATES = (
     "The task is to {instruction}.",
     "My instruction is to {instruction}.",
     "I was asked to {instruction}.",
 )
-_SCENE = (
+SCENE_TEMPLATES = (
     "I can see {objects} on the table.",
     "The scene contains {objects}.",
     "In front of me there are {objects}.",
 )
-_DONE_NONE = (
+DONE_NONE_TEMPLATES = (
     "Nothing has been done yet.",
     "I have not completed any subtask so far.",
     "This is the beginning of the task.",
 )
-_DONE = (
+DONE_TEMPLATES = (
     "I have just finished: {last}.",
     "The last completed subtask was to {last}.",
     "I already managed to {last}.",
@@ -209,7 +209,7 @@ _SUBTASK = (
 )
 
 
-def _region(x: float, y: float, width: int, height: int) -> str:
+def region_name(x: float, y: float, width: int, height: int) -> str:
     """'top left', 'middle right', 'centre', ...: the image third that (x, y) falls in."""
     h = "left" if x < width / 3 else "right" if x > 2 * width / 3 else "centre"
     v = "top" if y < height / 3 else "bottom" if y > 2 * height / 3 else "middle"
@@ -230,10 +230,10 @@ def _goal_phrase(goal, boxes_end, target: int, objects: Sequence[ObjectInfo], wi
             best, best_d = k, d
     if best is not None and best_d < 0.25 * max(width, height):
         return f"next to the {objects[best].label}"
-    return f"to the {_region(goal[0], goal[1], width, height)} of the table"
+    return f"to the {region_name(goal[0], goal[1], width, height)} of the table"
 
 
-def _scene_list(objects: Sequence[ObjectInfo]) -> str:
+def scene_list(objects: Sequence[ObjectInfo]) -> str:
     labels = [f"a {o.label}" for o in objects]
     if len(labels) <= 1:
         return "".join(labels) or "nothing"
@@ -293,13 +293,13 @@ def annotate(
         )
         temporal = " ".join(
             [
-                pick(_RECALL).format(instruction=instruction),
-                pick(_SCENE).format(objects=_scene_list(objects)),
-                pick(_DONE_NONE) if last is None else pick(_DONE).format(last=last),
+                pick(RECALL_TEMPLATES).format(instruction=instruction),
+                pick(SCENE_TEMPLATES).format(objects=scene_list(objects)),
+                pick(DONE_NONE_TEMPLATES) if last is None else pick(DONE_TEMPLATES).format(last=last),
                 pick(_NEXT).format(next=text, target=target),
             ]
         )
-        region = _region(*cents[t0, k], W, H)
+        region = region_name(*cents[t0, k], W, H)
         spatial = pick(_SPATIAL).format(target=target, region=region, goal_region=goal)
         subtasks.append(
             Subtask(start, end, text, sketch.to_json(), temporal=temporal, spatial=spatial, keyframe=t0)
