@@ -12,6 +12,8 @@ ground-truth Visual Sketch. Adding a task = subclass `Task`, fill these in, regi
 
 from __future__ import annotations
 
+import abc
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,8 +21,8 @@ import numpy as np
 from mjx_envs import scene
 
 
-class Task:
-    """Base class; see the module docstring for the contract."""
+class Task(abc.ABC):
+    """Abstract base; see the module docstring for the contract."""
 
     name: str = "task"
     num_subtasks: int = 1
@@ -42,23 +44,25 @@ class Task:
         """Hook to record initial geometry (e.g. a start yaw) in the task variables."""
         return tvars
 
+    @abc.abstractmethod
     def conditions(self, env, data, tvars) -> jax.Array:
         """bool[S]: whether each subtask's goal relation holds now (geometry only)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def goal(self, env, data, tvars, k) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(object id int32[], goal centre f32[3], yaw change f32[]) of subtask `k` (int32[])."""
-        raise NotImplementedError
 
     def rotation(self, tvars, k) -> jax.Array:
         """int32[]: the rotation arrow of subtask k's sketch, +1 ccw / -1 cw about world z, 0 none."""
         return jnp.zeros((), jnp.int32)
 
+    @abc.abstractmethod
     def instruction(self, env, tvars: dict[str, np.ndarray], seed: int) -> str:
-        raise NotImplementedError
+        """One phrasing (chosen by `seed`) of the task instruction."""
 
+    @abc.abstractmethod
     def subtask_texts(self, env, tvars: dict[str, np.ndarray]) -> list[str]:
-        raise NotImplementedError
+        """The text of every subtask, in order."""
 
 
 def color_of(env, obj) -> str:
