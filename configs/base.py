@@ -76,3 +76,18 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.eval_every = 0  # > 0: closed-loop MJX evaluation every N steps
     c.eval_num_envs = 16
     return c
+
+
+def reasoning_only(
+    c: ml_collections.ConfigDict, *, vision_lr: float, llm_lr: float
+) -> ml_collections.ConfigDict:
+    """Stages 1 and 2: text targets only (no action loss, expert frozen, no sketch augmentation),
+    cosine schedule with 3 % warmup."""
+    c.data.mode_balanced = False
+    c.optimizer.lr.vision, c.optimizer.lr.llm = vision_lr, llm_lr
+    c.optimizer.frozen = ("expert",)
+    c.optimizer.schedule = "cosine"
+    c.optimizer.warmup_fraction = 0.03
+    c.loss.action = 0.0
+    c.augment.perturb = False
+    return c

@@ -17,6 +17,7 @@ tests write exports; training only reads them (restoring onto any `shardings`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -135,15 +136,24 @@ def save_export(
         raise ExportError(f"export metadata (extra) is not JSON-serialisable: {e}") from None
     if path.exists() and not overwrite:
         raise ExportError(f"{path} already exists (pass overwrite=True / --overwrite to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        tmp.mkdir()
+    with atomic_directory(path) as tmp:
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save(tmp / PARAMS_DIR, unflatten(flat))
             ckptr.wait_until_finished()
         (tmp / CONFIG_FILE).write_text(json.dumps(model_config.to_dict(), indent=1, sort_keys=True))
         (tmp / METADATA_FILE).write_text(meta_text)
+    return path
+
+
+@contextlib.contextmanager
+def atomic_directory(path: Path):
+    """Yields a hidden temporary sibling of `path` to fill; on success it replaces `path` (an existing
+    one is swapped out and deleted), on any error it is removed, so `path` is never half-written."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        tmp.mkdir()
+        yield tmp
         if path.exists():
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             os.replace(path, old)
@@ -154,7 +164,6 @@ def save_export(
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return path
 
 
 def _read_json(path: Path, what: str) -> Any:

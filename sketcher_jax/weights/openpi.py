@@ -10,8 +10,6 @@ may name that `params/` directory or its parent.
 from __future__ import annotations
 
 import os
-import shutil
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -86,22 +84,9 @@ def write_openpi_params(out: str | os.PathLike, tree: Mapping, *, overwrite: boo
     out = Path(out).absolute()
     if out.exists() and not overwrite:
         raise WeightsError(f"{out} already exists (pass --overwrite to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        tmp.mkdir()
+    with checkpoints.atomic_directory(out) as tmp:
         with ocp.PyTreeCheckpointer() as ckptr:
             ckptr.save(tmp / "params", {"params": dict(tree)})
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
     return out / "params"
 
 
