@@ -1,27 +1,39 @@
-"""Batched closed-loop evaluation in MJX.
+"""Batched closed-loop evaluation in MJX: the scripted expert or a trained Action-Sketcher.
 
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
+    python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
+        [--hitl oracle] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N]
 
-Runs N envs under jit + vmap (a Python loop over one jitted batched control step, with a progress
-bar) and writes metrics.json: success_rate with its 95% Wilson interval, per-subtask completion rates,
-physics failure rate, episode lengths (first success step) and throughput. Only `--policy expert` exists
-so far (model checkpoints come with the agent); `--video` is not implemented yet.
+N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
+With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
+reasoning decode and action sampling; envs in different modes share every call). metrics.json holds
+success_rate with its 95 % Wilson interval, per-subtask completion, physics failure rate, episode
+lengths (first success step); for the agent also reasoning calls per episode, parse failures,
+fallbacks, mode switches, HITL corrections, the time split (prefill / reasoning / action / physics /
+rendering / host) and `success_per_second` (success rate / wall seconds of an episode, the paper's
+SR-per-time view). `--video DIR` writes MP4s of the first `--video-envs` envs with the current
+sketch and subtask overlaid. `evaluate_agent` is also what training calls for in-training evaluation.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import mjx_envs
-from mjx_envs import expert
+from mjx_envs import expert, scene, sketch_gt
+from mjx_envs.env import ACTION_DIM
+from mjx_envs.video import VideoWriter, frame
+from sketcher_jax.sketch import SketchError
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -35,6 +47,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+# -- jitted batched pieces (built once per env object) ------------------------------------------------
+
+
+@functools.cache
 def batched_expert_fns(env):
     """(reset f(rngs[B]) -> (State, ExpertState), step f(State, ExpertState) -> same), both jitted."""
 
@@ -49,61 +65,62 @@ def batched_expert_fns(env):
     return jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
 
 
-def evaluate_expert(
-    env, num_envs: int, seed: int, max_steps: int, progress: bool = True, chunk: int = 32
-) -> dict:
-    """Roll out the expert on `num_envs` seeds derived from `seed`; returns the metrics dict.
+@functools.cache
+def batched_env_fns(env):
+    """(reset, observe, step), jitted over a batch: observe(State) -> (ego u8[B,H,W,3], wrist, GT
+    sketch arrays); step(State, f32[B, 5]) -> State. Images at the env's image size."""
+    from mjx_envs.render import Renderer
 
-    Envs run in chunks of `chunk` through one compiled batched step (the last chunk is padded).
-    On CPU, keep chunks small: with jax 0.10.2 we saw a batch of 64 envs hang in XLA's CPU runtime.
-    """
-    reset, step = batched_expert_fns(env)
+    c = env.config
+    renderer = Renderer(
+        env.mj_model,
+        cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA),
+        width=c.image_width,
+        height=c.image_height,
+    )
+
+    def observe(s):
+        images = renderer.render(s.data)
+        return images[scene.EGO_CAMERA]["rgb"], images[scene.WRIST_CAMERA]["rgb"], sketch_gt.gt_arrays(env, s)
+
+    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(observe)), jax.jit(jax.vmap(env.step))
+
+
+def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
+    """Env keys padded to whole chunks (the last chunk repeats the last key) and the chunk size."""
     rngs = jax.random.split(jax.random.PRNGKey(seed), num_envs)
     chunk = max(1, min(chunk, num_envs))
-    nchunks = -(-num_envs // chunk)
-    rngs_pad = jnp.concatenate([rngs, jnp.repeat(rngs[-1:], nchunks * chunk - num_envs, axis=0)])
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    n = -(-num_envs // chunk) * chunk
+    return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
 
-        bar = tqdm(total=nchunks * max_steps, desc=env.task.name, file=sys.stderr)
-    finals, compile_s, run_s = [], 0.0, 0.0
-    for c in range(nchunks):
-        t0 = time.time()
-        state, es = reset(rngs_pad[c * chunk : (c + 1) * chunk])
-        state, es = step(state, es)  # compile (first chunk) + first step
-        jax.block_until_ready(state)
-        if c == 0:
-            compile_s = time.time() - t0
-        t1 = time.time()
-        for _ in range(max_steps - 1):
-            state, es = step(state, es)
-            if bar is not None:
-                bar.update(1)
-        jax.block_until_ready(state)
-        run_s += time.time() - t1
-        finals.append(
-            {
-                "success": np.asarray(state.metrics["success"]) > 0,
-                "failed": np.asarray(state.info["failed"]),
-                "sub": np.asarray(state.info["subtask_done"], np.float64),
-                "len": np.asarray(state.info["success_step"]),
-            }
-        )
-    if bar is not None:
-        bar.close()
+
+def _final(state) -> dict[str, np.ndarray]:
+    return {
+        "success": np.asarray(state.metrics["success"]) > 0,
+        "failed": np.asarray(state.info["failed"]),
+        "sub": np.asarray(state.info["subtask_done"], np.float64),
+        "len": np.asarray(state.info["success_step"]),
+    }
+
+
+def _gt_sketch(env, gt: dict, b: int):
+    try:
+        return sketch_gt.to_sketch(env, {k: v[b] for k, v in gt.items()})
+    except SketchError:
+        return None  # the target is not visible / projects outside the image
+
+
+def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
+    """The metrics dict shared by every policy: success with CI, subtasks, failures, lengths."""
     cat = {k: np.concatenate([f[k] for f in finals])[:num_envs] for k in finals[0]}
     success, failed, sub, lengths = cat["success"], cat["failed"], cat["sub"], cat["len"]
-    n, k = num_envs, int(success.sum())
-    lo, hi = wilson_interval(k, n)
+    k = int(success.sum())
+    lo, hi = wilson_interval(k, num_envs)
     ok_len = lengths[success & (lengths > 0)]
     return {
         "task": env.task.name,
-        "policy": "expert",
-        "num_envs": n,
-        "seed": seed,
-        "max_steps": max_steps,
-        "success_rate": k / n,
+        "num_envs": num_envs,
+        "success_rate": k / num_envs,
         "success_ci95": [lo, hi],
         "num_success": k,
         "failure_rate": float(failed.mean()),
@@ -112,40 +129,290 @@ def evaluate_expert(
         "episode_length_median": float(np.median(ok_len)) if ok_len.size else None,
         "episode_lengths": [int(x) if s else None for x, s in zip(lengths, success)],
         "control_hz": 1.0 / env.dt,
-        "compile_s": compile_s,
-        "run_s": run_s,
-        "chunk": chunk,
-        "physics_steps_per_s": nchunks * chunk * (max_steps - 1) * env.config.n_substeps / max(run_s, 1e-9),
         "backend": jax.default_backend(),
+        **extra,
     }
 
 
+def _bar(progress: bool, total: int, desc: str):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr)
+
+
+# -- the scripted expert --------------------------------------------------------------------------------
+
+
+def evaluate_expert(
+    env,
+    num_envs: int,
+    seed: int,
+    max_steps: int,
+    progress: bool = True,
+    chunk: int = 32,
+    *,
+    video: str | Path | None = None,
+    video_envs: int = 4,
+) -> dict:
+    """Roll out the expert on `num_envs` seeds derived from `seed`; returns the metrics dict.
+
+    Envs run in chunks of `chunk` through one compiled batched step (the last chunk is padded).
+    On CPU, keep chunks small: with jax 0.10.2 we saw a batch of 64 envs hang in XLA's CPU runtime.
+    With `video`, the first chunk is also rendered and its first `video_envs` envs are written as MP4s
+    with the ground-truth sketch of the current subtask.
+    """
+    reset, step = batched_expert_fns(env)
+    rngs, chunk = _chunks(seed, num_envs, chunk)
+    nchunks = len(rngs) // chunk
+    writer = VideoWriter(video, env.task.name, min(video_envs, chunk), 1.0 / env.dt) if video else None
+    bar = _bar(progress, nchunks * max_steps, env.task.name)
+    finals, compile_s, run_s = [], 0.0, 0.0
+    for c in range(nchunks):
+        t0 = time.time()
+        state, es = reset(rngs[c * chunk : (c + 1) * chunk])
+        for t in range(max_steps):
+            if writer is not None and c == 0:
+                _record(env, writer, state, None, "expert")
+            state, es = step(state, es)
+            if t == 0:
+                jax.block_until_ready(state)
+                if c == 0:
+                    compile_s = time.time() - t0
+                t1 = time.time()
+            if bar is not None:
+                bar.update(1)
+        jax.block_until_ready(state)
+        run_s += time.time() - t1
+        finals.append(_final(state))
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    return summarize(
+        env,
+        finals,
+        num_envs,
+        policy="expert",
+        seed=seed,
+        max_steps=max_steps,
+        compile_s=compile_s,
+        run_s=run_s,
+        chunk=chunk,
+        physics_steps_per_s=nchunks * chunk * (max_steps - 1) * env.config.n_substeps / max(run_s, 1e-9),
+    )
+
+
+def _record(env, writer: VideoWriter, state, agent, status: str) -> None:
+    """Adds one frame per recorded env: the agent's sketch and subtask, or the ground truth's."""
+    _, observe, _ = batched_env_fns(env)
+    ego, _, gt = jax.device_get(observe(state))
+    sub = np.asarray(state.info["subtask"])
+    tvars = jax.device_get(state.info["task"])
+    for i in writer.frames:
+        if agent is not None:
+            m = agent.memory[i]
+            sketch, caption, mode = m.sketch, m.subtask or "(no subtask yet)", f"{status} | {m.mode}"
+        else:
+            k = min(int(sub[i]), env.task.num_subtasks - 1)
+            sketch = _gt_sketch(env, gt, i)
+            caption, mode = env.subtask_text({key: v[i] for key, v in tvars.items()}, k), status
+        writer.add(i, frame(ego[i], sketch, caption, mode))
+
+
+# -- the Action-Sketcher agent ----------------------------------------------------------------------------
+
+
+def evaluate_agent(
+    env,
+    policy,
+    num_envs: int,
+    seed: int,
+    max_steps: int,
+    *,
+    config=None,
+    hitl=None,
+    chunk: int = 32,
+    progress: bool = True,
+    video: str | Path | None = None,
+    video_envs: int = 4,
+) -> dict:
+    """Closed-loop evaluation of a `sketcher_jax.agent.Policy` (see the module docstring).
+
+    `env` must render at the policy's image size (`mjx_envs.make(task, image_width=S, image_height=S)`);
+    `hitl` is an `on_sketch` callback (e.g. `OracleCorrector()`); it receives the ground-truth sketch of
+    the env's current subtask as observation['gt_sketch']. Episodes stop early once every env of a
+    chunk succeeded or failed.
+    """
+    from sketcher_jax.agent import COUNTERS, TIMERS, AgentConfig, SketchAgent
+
+    config = config or AgentConfig()
+    S = policy.image_size
+    if (env.config.image_width, env.config.image_height) != (S, S):
+        raise ValueError(
+            f"the env renders {env.config.image_width}x{env.config.image_height} images, the policy {S}x{S}: "
+            f"use mjx_envs.make(task, image_width={S}, image_height={S})"
+        )
+    reset, observe, step = batched_env_fns(env)
+    rngs, chunk = _chunks(seed, num_envs, chunk)
+    nchunks = len(rngs) // chunk
+    agent = SketchAgent(policy, config, action_dim=ACTION_DIM, on_sketch=hitl)
+    writer = VideoWriter(video, env.task.name, min(video_envs, chunk), 1.0 / env.dt) if video else None
+    bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
+    finals, counts, steps_run = [], {k: [] for k in COUNTERS}, []
+    timers = dict.fromkeys((*TIMERS, "render_s", "physics_s"), 0.0)
+    compile_s, wall_s = 0.0, 0.0
+    key = jax.random.PRNGKey(seed + 1)
+    for c in range(nchunks):
+        t_chunk = time.perf_counter()
+        state = reset(rngs[c * chunk : (c + 1) * chunk])
+        tvars = jax.device_get(state.info["task"])
+        first = c * chunk
+        instructions = [
+            env.instruction({k: v[b] for k, v in tvars.items()}, seed=seed * 100_003 + first + b)
+            for b in range(chunk)
+        ]
+        key, sub = jax.random.split(key)
+        agent.reset(instructions, sub)
+        local = {"render_s": 0.0, "physics_s": 0.0}
+        ran = max_steps
+        for t in range(max_steps):
+            t0 = time.perf_counter()
+            ego, wrist, gt = jax.device_get(observe(state))
+            proprio = np.asarray(state.obs["state"])
+            t1 = time.perf_counter()
+            local["render_s"] += t1 - t0
+            finished = (np.asarray(state.info["success_step"]) >= 0) | np.asarray(state.info["failed"])
+            if finished.all():
+                ran = t
+                break
+            extras = [{"gt_sketch": _gt_sketch(env, gt, b)} for b in range(chunk)] if hitl else None
+            actions = agent.act(ego, wrist, proprio, extras)
+            t2 = time.perf_counter()
+            state = jax.block_until_ready(step(state, jnp.asarray(actions)))
+            local["physics_s"] += time.perf_counter() - t2
+            if writer is not None and c == 0:
+                _record(env, writer, state, agent, f"step {t + 1}")
+            if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
+                compile_s = time.perf_counter() - t_chunk
+                base = {**agent.timers, **local}
+                for k in local:
+                    local[k] = 0.0
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.update(max_steps - ran)
+        steps_run.append(ran)
+        wall_s += time.perf_counter() - t_chunk
+        for k in TIMERS:
+            timers[k] += agent.timers[k] - (base[k] if c == 0 else 0.0)
+        for k in local:
+            timers[k] += local[k]
+        for k in COUNTERS:
+            counts[k].append(agent.counts[k])
+        finals.append(_final(state))
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    per_env = {k: np.concatenate(v)[:num_envs] for k, v in counts.items()}
+    wall_s -= compile_s
+    episode_s = wall_s / nchunks  # envs of a chunk run side by side
+    out = summarize(
+        env,
+        finals,
+        num_envs,
+        policy="agent",
+        seed=seed,
+        max_steps=max_steps,
+        chunk=chunk,
+        agent_config={k: getattr(config, k) for k in config.__dataclass_fields__},
+        hitl=type(hitl).__name__ if hitl is not None else None,
+        compile_s=compile_s,
+        wall_s=wall_s,
+        steps_run=steps_run,
+        time_split_s=timers,
+        episode_wall_s=episode_s,
+    )
+    out["success_per_second"] = out["success_rate"] / max(episode_s, 1e-9)
+    out["reasoning_calls_per_episode"] = float(per_env["reasoning_calls"].mean())
+    out["mode_switches_per_episode"] = float(per_env["mode_switches"].mean())
+    for k in ("decisions", "action_chunks", "parse_failures", "retries", "fallbacks", "forced_actions"):
+        out[k] = int(per_env[k].sum())
+    out["hitl_corrections"] = int(per_env["hitl_corrections"].sum())
+    out["hitl_rejected"] = int(per_env["hitl_rejected"].sum())
+    out["reasoning_tokens"] = int(per_env["reasoning_tokens"].sum())
+    out["reasoning_tokens_per_s"] = out["reasoning_tokens"] / max(timers["reasoning_s"], 1e-9)
+    return out
+
+
+# -- CLI ----------------------------------------------------------------------------------------------
+
+
 def main(argv=None) -> int:
+    from sketcher_jax.agent import ABLATIONS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help=f"one of {sorted(mjx_envs.TASKS)}")
-    p.add_argument("--policy", default="expert", help="'expert' (checkpoint policies: not yet)")
+    p.add_argument(
+        "--policy", default="expert", help="'expert' or an export directory (python -m train.export)"
+    )
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the task's)")
     p.add_argument("--out", default="metrics.json")
     p.add_argument("--chunk", type=int, default=32, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--video", default=None, help="not implemented yet")
+    p.add_argument("--video", default=None, help="directory for MP4s of the first --video-envs envs")
+    p.add_argument("--video-envs", type=int, default=4)
+    p.add_argument("--hitl", choices=("oracle",), default=None, help="simulated human sketch correction")
+    p.add_argument("--hitl-tau", type=float, default=0.5, help="oracle: correct when target-box IoU < tau")
+    p.add_argument("--ablate", choices=ABLATIONS, default=None)
+    p.add_argument("--replan-every", type=int, default=None, help="actions executed per chunk (default H)")
+    p.add_argument("--retries", type=int, default=2, help="resampling attempts for a malformed sketch")
     a = p.parse_args(argv)
-    if a.policy != "expert":
-        p.error("only --policy expert is implemented so far")
-    if a.video:
-        p.error("--video is not implemented yet")
-    env = mjx_envs.make(a.task)
-    steps = a.max_steps or env.task.max_steps
-    metrics = evaluate_expert(env, a.num_envs, a.seed, steps, not a.no_progress, a.chunk)
+    if a.num_envs < 1:
+        p.error(f"--num-envs must be >= 1, got {a.num_envs}")
+    if a.task not in mjx_envs.TASKS:
+        p.error(f"unknown task {a.task!r}; tasks: {', '.join(sorted(mjx_envs.TASKS))}")
+    if a.policy == "expert":
+        if a.hitl or a.ablate:
+            p.error("--hitl and --ablate apply to a model policy, not to the expert")
+        env = mjx_envs.make(a.task)
+        steps = a.max_steps or env.task.max_steps
+        metrics = evaluate_expert(
+            env, a.num_envs, a.seed, steps, not a.no_progress, a.chunk, video=a.video, video_envs=a.video_envs
+        )
+    else:
+        from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy
+
+        if not Path(a.policy).is_dir():
+            p.error(f"--policy must be 'expert' or an export directory; {a.policy!r} is neither")
+        policy = Policy.load(a.policy)
+        S = policy.image_size
+        env = mjx_envs.make(a.task, image_width=S, image_height=S)
+        steps = a.max_steps or env.task.max_steps
+        metrics = evaluate_agent(
+            env,
+            policy,
+            a.num_envs,
+            a.seed,
+            steps,
+            config=AgentConfig(replan_every=a.replan_every, retries=a.retries, ablate=a.ablate),
+            hitl=OracleCorrector(a.hitl_tau) if a.hitl == "oracle" else None,
+            chunk=a.chunk,
+            progress=not a.no_progress,
+            video=a.video,
+            video_envs=a.video_envs,
+        )
+        metrics["policy"] = str(Path(a.policy).absolute())
     with open(a.out, "w") as f:
         json.dump(metrics, f, indent=2)
     lo, hi = metrics["success_ci95"]
     print(
         f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
-        f"subtasks {np.round(metrics['subtask_completion'], 3).tolist()}, "
-        f"{metrics['physics_steps_per_s']:.0f} physics steps/s -> {a.out}"
+        f"subtasks {np.round(metrics['subtask_completion'], 3).tolist()} -> {a.out}"
     )
     return 0
 

@@ -233,19 +233,33 @@ class SketcherModel:
         return logits, new
 
     def generate(
-        self, params, cache: KVCache, logits: Array, rng: Array, *, max_len: int, temperature: float = 0.0
+        self,
+        params,
+        cache: KVCache,
+        logits: Array,
+        rng: Array,
+        *,
+        max_len: int,
+        temperature: float | Array = 0.0,
+        active: Array | None = None,
     ) -> tuple[Array, Array, KVCache]:
         """Decodes up to `max_len` tokens after <BOR> inside `lax.while_loop`, stopping each example
-        at <EOR>. `logits` f32[B, V] are those returned by `decode_step` for the gate. Returns
-        tokens i32[B, max_len] (pad after the stop), lengths i32[B] (incl. <EOR>), the cache.
-        The cache needs room for max_len more tokens."""
+        at <EOR>. `logits` f32[B, V] are those returned by `decode_step` for the gate. `temperature`
+        (a Python float or a traced f32[] / f32[B]; 0 = greedy) may change without recompiling;
+        rows where `active` bool[B] is False generate nothing (the loop ends when every active row
+        stopped). Returns tokens i32[B, max_len] (pad after the stop), lengths i32[B] (incl. <EOR>),
+        the cache. The cache needs room for max_len more tokens."""
         c = self.config
         B = logits.shape[0]
 
         def pick(key, lg):
-            if temperature == 0.0:
-                return jnp.argmax(lg, axis=-1).astype(jnp.int32)
-            return jax.random.categorical(key, lg / temperature, axis=-1).astype(jnp.int32)
+            greedy = jnp.argmax(lg, axis=-1).astype(jnp.int32)
+            if isinstance(temperature, (int, float)) and temperature == 0.0:
+                return greedy
+            temp = jnp.broadcast_to(jnp.asarray(temperature, jnp.float32), (B,))
+            scaled = lg / jnp.maximum(temp, 1e-6)[:, None]
+            sampled = jax.random.categorical(key, scaled, axis=-1).astype(jnp.int32)
+            return jnp.where(temp > 0, sampled, greedy)
 
         def cond(state):
             step, _, done, *_ = state
@@ -264,7 +278,7 @@ class SketcherModel:
         init = (
             jnp.int32(0),
             jnp.full((B, max_len), c.pad_id, jnp.int32),
-            jnp.zeros((B,), bool),
+            jnp.zeros((B,), bool) if active is None else ~active,
             jnp.zeros((B,), jnp.int32),
             logits,
             cache,

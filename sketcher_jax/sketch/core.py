@@ -157,6 +157,21 @@ class Sketch:
     def replace(self, **changes) -> Sketch:
         return dataclasses.replace(self, **changes)
 
+    def scaled(self, factor: float) -> Sketch:
+        """The same sketch in a frame `factor` times larger (e.g. to draw it on an upscaled image)."""
+
+        def sc(items):
+            return tuple(tuple(v * factor for v in item) for item in items)
+
+        return Sketch(
+            boxes=sc(self.boxes),
+            points=sc(self.points),
+            star_points=sc(self.star_points),
+            arrows=sc(self.arrows),
+            jagged_arrows=sc(self.jagged_arrows),
+            rotations=tuple(dataclasses.replace(r, center=sc([r.center])[0]) for r in self.rotations),
+        )
+
     def keypoints(self) -> tuple[Point, ...]:
         """Points that arrows and rotations may be anchored to: `points` then `star_points`."""
         return self.points + self.star_points

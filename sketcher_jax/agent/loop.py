@@ -1,0 +1,275 @@
+"""The See-Think-Sketch-Act agent over a batch of environments.
+
+At every control step each env pops the next action of its current chunk. Envs whose chunk is used
+up take a decision, all together in one batched model call (`Policy.decide`):
+  * gate <BOA>: sample an action chunk from the cached prefix and execute its first `replan_every`
+    actions (receding horizon);
+  * gate <BOR>: decode the reasoning (temporal reasoning, next subtask, spatial reasoning, Visual
+    Sketch) with the KV cache, parse and validate it; a malformed or invalid generation is retried
+    with sampling up to `retries` times, then the previous sketch is kept (both counted). The human /
+    oracle callback `on_sketch` may replace the sketch. The sketch is then drawn on the current ego
+    view, the finished subtask goes to the history, and the env decides again (now with the new
+    sketch image and subtask) until it acts; after `max_reasoning_per_step` reasonings in a row the
+    action gate is forced (counted).
+Envs in different modes share every call: rows that do not need a call are masked, so the model is
+compiled once per batch size and never called per env.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import jax
+import numpy as np
+
+from sketcher_jax.agent.policy import Policy
+from sketcher_jax.sketch import Sketch, SketchError, validate
+from sketcher_jax.text import decode_generation
+
+log = logging.getLogger(__name__)
+
+ABLATIONS = ("no_sketch", "task_level")
+
+# on_sketch(env_index, observation, proposed_sketch) -> the sketch to render and act on (None keeps it).
+SketchCallback = Callable[[int, Mapping[str, Any], Sketch], "Sketch | None"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Inference-time knobs.
+
+    Attributes:
+      replan_every: actions executed from each chunk before the next decision (None: the whole chunk).
+      temperature: reasoning decode temperature of the first attempt (0 = greedy).
+      retries: extra attempts, sampled at `retry_temperature`, for a malformed / invalid generation.
+      max_reasoning_per_step: reasonings in a row before the action gate is forced.
+      clip_sketch: clamp sketch coordinates that overshoot the image by a little (`validate(clip=)`).
+      ablate: None, "no_sketch" (the sketch image shows the view with nothing drawn) or "task_level"
+        (only the first sketch of an episode is kept; later reasoning updates the text only).
+    """
+
+    replan_every: int | None = None
+    temperature: float = 0.0
+    retries: int = 2
+    retry_temperature: float = 0.7
+    max_reasoning_per_step: int = 2
+    clip_sketch: bool = True
+    ablate: str | None = None
+
+    def __post_init__(self):
+        if self.replan_every is not None and self.replan_every < 1:
+            raise ValueError(f"replan_every must be >= 1 or None, got {self.replan_every}")
+        if self.retries < 0 or self.max_reasoning_per_step < 1:
+            raise ValueError(
+                f"retries must be >= 0 and max_reasoning_per_step >= 1, got {self.retries}, "
+                f"{self.max_reasoning_per_step}"
+            )
+        if self.ablate not in (None, *ABLATIONS):
+            raise ValueError(f"ablate must be one of {ABLATIONS} or None, got {self.ablate!r}")
+
+
+@dataclasses.dataclass
+class EnvMemory:
+    """What the agent remembers about one env between steps (host side)."""
+
+    instruction: str
+    history: list[str] = dataclasses.field(default_factory=list)
+    subtask: str | None = None
+    sketch: Sketch | None = None
+    reference: np.ndarray | None = None  # u8[H, W, 3] ego view the sketch is drawn on
+    reasoning: str = ""  # the last accepted reasoning text
+    queue: np.ndarray | None = None  # f32[n, A] actions still to execute
+    mode: str = "none"  # last gate: "reasoning" / "action"
+    streak: int = 0  # reasonings in a row
+
+
+COUNTERS = (
+    "decisions",
+    "reasoning_calls",
+    "action_chunks",
+    "parse_failures",
+    "retries",
+    "fallbacks",
+    "forced_actions",
+    "mode_switches",
+    "hitl_corrections",
+    "hitl_rejected",
+    "reasoning_tokens",
+)
+TIMERS = ("prefill_s", "reasoning_s", "action_s", "agent_host_s")
+
+
+class SketchAgent:
+    """Batched See-Think-Sketch-Act loop around a `Policy` (see the module docstring).
+
+    Use: `agent.reset(instructions, rng)` once per batch of episodes, then `agent.act(base, wrist,
+    state)` every control step. `agent.memory[i]` holds env i's subtask, sketch and history;
+    `agent.counts` per-env counters (`COUNTERS`), `agent.timers` wall seconds (`TIMERS`)."""
+
+    def __init__(
+        self,
+        policy: Policy,
+        config: AgentConfig = AgentConfig(),
+        *,
+        action_dim: int,
+        on_sketch: SketchCallback | None = None,
+    ):
+        self.policy, self.config, self.action_dim, self.on_sketch = policy, config, int(action_dim), on_sketch
+        self.memory: list[EnvMemory] = []
+        self.counts: dict[str, np.ndarray] = {}
+        self.timers = dict.fromkeys(TIMERS, 0.0)
+
+    def reset(self, instructions: Sequence[str], rng: jax.Array) -> None:
+        self.memory = [EnvMemory(str(text)) for text in instructions]
+        self.counts = {k: np.zeros(len(self.memory), np.int64) for k in COUNTERS}
+        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self._rng = rng
+
+    def _next_key(self) -> jax.Array:
+        self._rng, key = jax.random.split(self._rng)
+        return key
+
+    # -- one control step ----------------------------------------------------------------------------
+
+    def act(
+        self,
+        base: np.ndarray,
+        wrist: np.ndarray,
+        state: np.ndarray,
+        extras: Sequence[Mapping[str, Any]] | None = None,
+    ) -> np.ndarray:
+        """Next env action f32[B, action_dim] for ego images u8[B, H, W, 3], wrist images and proprio
+        f32[B, P]. `extras[i]` is passed to `on_sketch` with env i's observation (e.g. 'gt_sketch'
+        for the oracle corrector)."""
+        if len(base) != len(self.memory):
+            raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
+        base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
+        need = np.array([m.queue is None or len(m.queue) == 0 for m in self.memory])
+        for m in self.memory:
+            m.streak = 0
+        while need.any():
+            need &= ~self._decide(base, wrist, state, need, extras)
+        out = np.stack([m.queue[0] for m in self.memory])
+        for m in self.memory:
+            m.queue = m.queue[1:]
+        return out
+
+    def _batch(self, base, wrist, state):
+        p, H, W = self.policy, base.shape[1], base.shape[2]
+        refs, valid, sketches, prompts = [], [], [], []
+        for i, m in enumerate(self.memory):
+            has = m.sketch is not None
+            refs.append(m.reference if has else np.zeros_like(base[i]))
+            valid.append(has)
+            drawn = None if self.config.ablate == "no_sketch" else m.sketch
+            sketches.append(p.sketch_fields(drawn, W, H))
+            prompts.append(p.prompt(m.instruction, m.history, m.subtask))
+        return p.batch(base, wrist, np.stack(refs), np.array(valid), sketches, prompts, state)
+
+    def _decide(self, base, wrist, state, need, extras) -> np.ndarray:
+        """One batched decision for the rows in `need`; returns the rows that now have actions."""
+        p, cfg, cnt = self.policy, self.config, self.counts
+        t0 = time.perf_counter()
+        batch = self._batch(base, wrist, state)
+        force = need & np.array([m.streak >= cfg.max_reasoning_per_step for m in self.memory])
+        t1 = time.perf_counter()
+        cache, logits, gate, mstate = jax.block_until_ready(p.decide(p.params, batch, force))
+        t2 = time.perf_counter()
+        self.timers["agent_host_s"] += t1 - t0
+        self.timers["prefill_s"] += t2 - t1
+        gate = np.asarray(gate)
+        acting = need & (gate == p.model.config.boa_id)
+        reasoning = need & ~acting
+        cnt["decisions"] += need
+        cnt["forced_actions"] += force
+        for i in np.flatnonzero(need):
+            mode = "action" if acting[i] else "reasoning"
+            m = self.memory[i]
+            cnt["mode_switches"][i] += m.mode != "none" and m.mode != mode
+            m.mode = mode
+        if acting.any():
+            t = time.perf_counter()
+            chunk = np.asarray(p.act(p.params, cache, mstate, self._next_key()))
+            self.timers["action_s"] += time.perf_counter() - t
+            actions = p.env_actions(chunk, self.action_dim)
+            n = cfg.replan_every or p.horizon
+            for i in np.flatnonzero(acting):
+                self.memory[i].queue = actions[i, :n]
+            cnt["action_chunks"] += acting
+        if reasoning.any():
+            self._reason(cache, logits, reasoning, base, wrist, state, extras)
+        return acting
+
+    def _reason(self, cache, logits, rows, base, wrist, state, extras) -> None:
+        p, cfg, cnt = self.policy, self.config, self.counts
+        H, W = base.shape[1:3]
+        pending, results = rows.copy(), {}
+        for attempt in range(1 + cfg.retries):
+            temp = np.where(pending, cfg.temperature if attempt == 0 else cfg.retry_temperature, 0.0)
+            t = time.perf_counter()
+            key = self._next_key()
+            tokens, lengths = p.reason(p.params, cache, logits, key, pending, temp.astype(np.float32))
+            tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+            self.timers["reasoning_s"] += time.perf_counter() - t
+            cnt["reasoning_tokens"] += np.where(pending, lengths, 0)
+            if attempt:
+                cnt["retries"] += pending
+            for i in np.flatnonzero(pending):
+                try:
+                    r = decode_generation(p.tokenizer, tokens[i, : lengths[i]])
+                    sketch = validate(r.sketch, W, H, spec=p.sketch_spec, clip=cfg.clip_sketch)
+                except SketchError as e:
+                    cnt["parse_failures"][i] += 1
+                    log.debug("env %d: unusable reasoning (%s)", i, e)
+                    continue
+                results[i] = (r, sketch)
+                pending[i] = False
+            if not pending.any():
+                break
+        cnt["reasoning_calls"] += rows
+        cnt["fallbacks"] += pending
+        for i in np.flatnonzero(rows):
+            m = self.memory[i]
+            m.streak += 1
+            if i not in results:  # keep the previous sketch and subtask; act on them
+                m.streak = cfg.max_reasoning_per_step
+                continue
+            r, sketch = results[i]
+            sketch = self._human(i, sketch, base[i], wrist[i], state[i], extras, W, H)
+            if r.subtask != m.subtask:
+                if m.subtask is not None:
+                    m.history.append(m.subtask)
+                m.subtask = r.subtask
+            m.reasoning = dataclasses.replace(r, sketch=sketch).to_text()
+            if cfg.ablate == "task_level" and m.sketch is not None:
+                continue  # one sketch for the whole task
+            m.sketch, m.reference = sketch, base[i].copy()
+
+    def _human(self, i, sketch, base, wrist, state, extras, W, H) -> Sketch:
+        """Runs `on_sketch` for env i: the sketch to use (the proposal if the callback's is invalid)."""
+        if self.on_sketch is None:
+            return sketch
+        m = self.memory[i]
+        obs = {
+            "base_rgb": base,
+            "wrist_rgb": wrist,
+            "state": state,
+            "instruction": m.instruction,
+            "subtask": m.subtask,
+            **(dict(extras[i]) if extras is not None else {}),
+        }
+        new = self.on_sketch(i, obs, sketch)
+        if new is None or new == sketch:
+            return sketch
+        try:
+            new = validate(new, W, H, spec=self.policy.sketch_spec, clip=self.config.clip_sketch)
+        except (SketchError, TypeError) as e:
+            log.warning("env %d: on_sketch returned an unusable sketch (%s); keeping the proposal", i, e)
+            self.counts["hitl_rejected"][i] += 1
+            return sketch
+        self.counts["hitl_corrections"][i] += 1
+        return new

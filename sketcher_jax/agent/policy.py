@@ -1,0 +1,208 @@
+"""A trained Action-Sketcher as a batched policy: model + params + the assets that map observations to
+model inputs and model outputs to env actions.
+
+`Policy` owns three jitted functions, each compiled once per batch size:
+  decide(params, batch, force_action) -> KV cache after the gate, next-token logits, gate token i32[B]
+  reason(params, cache, logits, rng, active, temperature) -> reasoning tokens i32[B, R], lengths i32[B]
+  act(params, cache, state, rng) -> action chunk f32[B, H, A] (normalised model space)
+Rows that do not need a call still ride along (static shapes, no per-env model call); `reason` stops
+as soon as every *active* row emitted <EOR>. The sketch image is built exactly as in training
+(`data.samples.model_batch` renders the sketch onto the reference view inside `decide`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sketcher_jax import checkpoints
+from sketcher_jax.data.normalize import Mode, NormStats, load_norm_stats, normalize, unnormalize
+from sketcher_jax.data.samples import NUM_IMAGES, SKETCH_FIELDS, SKETCH_PREFIX, model_batch, resize
+from sketcher_jax.models import ModelConfig, SketcherModel
+from sketcher_jax.sketch import Sketch, SketchSpec, to_arrays
+from sketcher_jax.text import SequenceBuilder, Tokenizer
+from sketcher_jax.text.tokenizer import PALIGEMMA_SPECIAL
+
+
+class PolicyError(ValueError):
+    """An export or its assets cannot be used as a policy (names the file and the problem)."""
+
+
+def load_tokenizer(assets: Path, preset: str, mcfg: ModelConfig) -> Tokenizer:
+    """The run's tokenizer from assets/tokenizer.model, checked against the model's special ids."""
+    path = assets / "tokenizer.model"
+    if not path.is_file():
+        raise PolicyError(f"{path} is missing: export the run with `python -m train.export`")
+    special = PALIGEMMA_SPECIAL if preset == "paligemma" else None
+    tok = Tokenizer.from_serialized(path.read_bytes(), special)
+    got = (tok.bor_id, tok.eor_id, tok.boa_id, tok.pad_id)
+    want = (mcfg.bor_id, mcfg.eor_id, mcfg.boa_id, mcfg.pad_id)
+    if got != want:
+        raise PolicyError(f"{path}: special ids (bor, eor, boa, pad) {got} differ from the model's {want}")
+    return tok
+
+
+class Policy:
+    """See the module docstring. Build with `Policy.load(export_dir)` or directly from params (the
+    in-training evaluation does that with the live, possibly sharded, parameters)."""
+
+    def __init__(
+        self,
+        model: SketcherModel,
+        params,
+        tokenizer: Tokenizer,
+        *,
+        max_len: int,
+        norm_stats: NormStats | None = None,
+        norm_mode: Mode = "quantile",
+        sketch_spec: SketchSpec | None = None,
+        max_reasoning_tokens: int | None = None,
+        num_flow_steps: int = 10,
+    ):
+        c = model.config
+        if c.num_images != NUM_IMAGES:
+            raise PolicyError(
+                f"the agent feeds {NUM_IMAGES} images (base, wrist, sketch); the model takes {c.num_images}"
+            )
+        self.model, self.params, self.tokenizer = model, params, tokenizer
+        self.sequences = SequenceBuilder(
+            tokenizer,
+            max_len=max_len,
+            tokens_per_image=c.vision.num_patches,
+            action_tokens=1 + c.action_horizon,
+        )
+        self.text_len = self.sequences.text_len(NUM_IMAGES)
+        self.max_reasoning_tokens = int(max_reasoning_tokens or self.text_len)
+        if self.max_reasoning_tokens < 1:
+            raise PolicyError(f"max_reasoning_tokens must be >= 1, got {max_reasoning_tokens}")
+        self.norm_stats, self.norm_mode = norm_stats, norm_mode
+        self.sketch_spec = sketch_spec or SketchSpec()
+        self.num_flow_steps = int(num_flow_steps)
+        self.image_size = c.vision.image_size
+        self.horizon = c.action_horizon
+        self.decide = jax.jit(self._decide)
+        self.reason = jax.jit(self._reason)
+        self.act = jax.jit(self._act)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, shardings=None, max_len: int | None = None, **kwargs) -> Policy:
+        """A policy from a `train.export` directory (params + model_config.json + assets/)."""
+        path = Path(path).expanduser()
+        params, mcfg, _ = checkpoints.load_export(path, shardings=shardings)
+        assets = path / "assets"
+        cfg_file = assets / "config.json"
+        cfg = {}
+        if cfg_file.is_file():
+            try:
+                cfg = json.loads(cfg_file.read_text())
+            except json.JSONDecodeError as e:
+                raise PolicyError(f"{cfg_file} is not valid JSON: {e}") from None
+        if max_len is None:
+            max_len = cfg.get("data", {}).get("max_len")
+            if max_len is None:
+                raise PolicyError(f"{cfg_file} gives no data.max_len; pass max_len= explicitly")
+        tokenizer = load_tokenizer(assets, cfg.get("tokenizer_preset", "auto"), mcfg)
+        stats_file = assets / "norm_stats.json"
+        stats = load_norm_stats(stats_file) if stats_file.is_file() else None
+        return cls(SketcherModel(mcfg), params, tokenizer, max_len=int(max_len), norm_stats=stats, **kwargs)
+
+    # -- host-side conversions -------------------------------------------------------------------
+
+    def _pad(self, x: np.ndarray) -> np.ndarray:
+        A = self.model.config.action_dim
+        if x.shape[-1] > A:
+            raise ValueError(f"state has {x.shape[-1]} dims, more than the model's action_dim {A}")
+        return np.concatenate([x, np.zeros((*x.shape[:-1], A - x.shape[-1]), np.float32)], -1)
+
+    def model_state(self, state: np.ndarray) -> np.ndarray:
+        """Env proprio f32[B, P] -> normalised, padded model state f32[B, action_dim]."""
+        state = np.asarray(state, np.float32)
+        if self.norm_stats is not None:
+            state = normalize(state, self.norm_stats.state, self.norm_mode)
+        return self._pad(state.astype(np.float32))
+
+    def env_actions(self, chunk: np.ndarray, action_dim: int) -> np.ndarray:
+        """Model chunk f32[B, H, action_dim_model] -> env actions f32[B, H, action_dim] (unnormalised)."""
+        a = np.asarray(chunk, np.float32)[..., :action_dim]
+        if self.norm_stats is not None:
+            if self.norm_stats.action.dim != action_dim:
+                raise ValueError(
+                    f"norm stats describe {self.norm_stats.action.dim} action dims, the env has {action_dim}"
+                )
+            a = unnormalize(a, self.norm_stats.action, self.norm_mode)
+        return a.astype(np.float32)
+
+    def prompt(self, instruction: str, history, subtask: str | None) -> dict[str, np.ndarray]:
+        """Prefix-only text (the model picks the gate): tokens i32[L], input_mask / ar_mask bool[L]."""
+        seq = self.sequences.build(
+            num_images=NUM_IMAGES, instruction=instruction, history=history, subtask=subtask, mode="prefix"
+        )
+        return {"tokens": seq.tokens, "input_mask": seq.input_mask, "ar_mask": seq.ar_mask}
+
+    def sketch_fields(self, sketch: Sketch | None, width: int, height: int) -> dict[str, np.ndarray]:
+        """sketch/* arrays of one sketch in a (width x height) frame (an empty sketch for None)."""
+        arrays = to_arrays(sketch or Sketch(), self.sketch_spec, width=width, height=height)
+        return {SKETCH_PREFIX + f: np.asarray(getattr(arrays, f)) for f in SKETCH_FIELDS}
+
+    def batch(
+        self,
+        base: np.ndarray,
+        wrist: np.ndarray,
+        reference: np.ndarray,
+        sketch_valid: np.ndarray,
+        sketches: list[dict[str, np.ndarray]],
+        prompts: list[dict[str, np.ndarray]],
+        state: np.ndarray,
+    ) -> dict[str, np.ndarray]:
+        """The sample-dict batch `decide` takes (same keys as training samples). Images u8[B, S, S, 3]
+        at any size (resized to the model's); reference = the view each sketch was drawn on."""
+        S = self.image_size
+        imgs = np.stack(
+            [np.stack([resize(b, S), resize(w, S), resize(r, S)]) for b, w, r in zip(base, wrist, reference)]
+        )
+        B, L, (H, A) = len(imgs), self.text_len, (self.horizon, self.model.config.action_dim)
+        out = {
+            "images": imgs,
+            "image_mask": np.stack([np.ones(B, bool), np.ones(B, bool), np.asarray(sketch_valid, bool)], 1),
+            "sketch_valid": np.asarray(sketch_valid, bool),
+            "state": self.model_state(state),
+            "loss_mask": np.zeros((B, L), bool),
+            "actions": np.zeros((B, H, A), np.float32),
+            "action_mask": np.zeros((B, H, A), bool),
+        }
+        for key in ("tokens", "input_mask", "ar_mask"):
+            out[key] = np.stack([p[key] for p in prompts])
+        for key in sketches[0]:
+            out[key] = np.stack([s[key] for s in sketches])
+        return out
+
+    # -- jitted model calls ------------------------------------------------------------------------
+
+    def _decide(self, params, batch, force_action):
+        model, c = self.model, self.model.config
+        obs = model_batch(batch).obs
+        cache, gate_logits = model.prefill(params, obs, max_decode_len=1 + self.max_reasoning_tokens)
+        choice = jnp.where(gate_logits[:, 0] > gate_logits[:, 1], c.bor_id, c.boa_id)
+        gate = jnp.where(force_action, c.boa_id, choice).astype(jnp.int32)
+        logits, cache = model.decode_step(params, cache, gate)
+        return cache, logits, gate, obs.state
+
+    def _reason(self, params, cache, logits, rng, active, temperature):
+        tokens, lengths, _ = self.model.generate(
+            params,
+            cache,
+            logits,
+            rng,
+            max_len=self.max_reasoning_tokens,
+            temperature=temperature,
+            active=active,
+        )
+        return tokens, lengths
+
+    def _act(self, params, cache, state, rng):
+        return self.model.sample_actions(params, cache, state, rng, num_steps=self.num_flow_steps)

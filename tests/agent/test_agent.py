@@ -1,0 +1,211 @@
+"""The See-Think-Sketch-Act loop: gate handling, retries and fallback on malformed sketches, the
+human-in-the-loop callback, the oracle corrector, ablations. The model is the real `tiny` network
+(random weights); its gate and reasoning are scripted so every branch is exercised deterministically."""
+
+import jax
+import numpy as np
+import pytest
+
+from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy, SketchAgent
+from sketcher_jax.data.samples import SKETCH_PREFIX
+from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.sketch import Sketch, to_arrays
+from sketcher_jax.text import Tokenizer, format_reasoning
+
+B, S, P = 3, 64, 13
+GOOD = Sketch(
+    boxes=((10, 10, 30, 30),), points=((20, 20),), star_points=((40, 40),), arrows=((20, 20, 40, 40),)
+)
+OTHER = Sketch(boxes=((5, 40, 20, 60),), points=((12, 50),))
+
+
+class Scripted(Policy):
+    """A real tiny policy whose gate and reasoning text follow a script: `gates[call]` is the gate per
+    row (True = <BOR>) and `texts` a queue of reasoning texts per row."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.gates, self.texts, self.decide_calls = [], {}, 0
+        real_decide = self.decide
+
+        def decide(params, batch, force):
+            cache, logits, gate, state = real_decide(params, batch, force)
+            want = self.gates[min(self.decide_calls, len(self.gates) - 1)]
+            self.decide_calls += 1
+            c = self.model.config
+            gate = np.where(np.asarray(force), c.boa_id, np.where(want, c.bor_id, c.boa_id))
+            return cache, logits, gate, state
+
+        def reason(params, cache, logits, rng, active, temperature):
+            R = self.max_reasoning_tokens
+            tokens = np.full((B, R), self.tokenizer.pad_id, np.int32)
+            lengths = np.zeros(B, np.int32)
+            for i in np.flatnonzero(np.asarray(active)):
+                ids = [*self.tokenizer.encode(self.texts[i].pop(0)), self.tokenizer.eor_id][:R]
+                tokens[i, : len(ids)], lengths[i] = ids, len(ids)
+            return tokens, lengths
+
+        self.decide, self.reason = decide, reason
+
+
+@pytest.fixture(scope="module")
+def policy():
+    model = SketcherModel(get_model_config("tiny"))
+    params = model.init(jax.random.key(0))
+    return Scripted(model, params, Tokenizer(), max_len=448, max_reasoning_tokens=160)
+
+
+def obs(seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, (B, S, S, 3), dtype=np.uint8)
+    return base, base[:, ::-1].copy(), np.zeros((B, P), np.float32)
+
+
+def reasoning(subtask, sketch=GOOD):
+    return format_reasoning("I see the blocks.", subtask, "the red block is left", sketch)
+
+
+def script(policy, gates, texts):
+    policy.gates, policy.texts, policy.decide_calls = gates, {i: list(t) for i, t in texts.items()}, 0
+
+
+def fresh(policy, gates, texts, **kw):
+    script(policy, gates, texts)
+    agent = SketchAgent(policy, AgentConfig(**kw.pop("config", {})), action_dim=5, **kw)
+    agent.reset(["stack the blocks"] * B, jax.random.key(1))
+    return agent
+
+
+def test_mixed_modes_in_one_batch_and_memory_updates(policy):
+    # Row 0 reasons then acts; rows 1-2 act at once. One batched call serves all.
+    agent = fresh(
+        policy, [[True, False, False], [False, False, False]], {0: [reasoning("pick the red block")]}
+    )
+    a = agent.act(*obs())
+    assert a.shape == (B, 5) and np.isfinite(a).all()
+    m = agent.memory[0]
+    assert m.subtask == "pick the red block" and m.sketch == GOOD and m.history == []
+    np.testing.assert_array_equal(m.reference, obs()[0][0])
+    assert agent.memory[1].sketch is None and agent.memory[1].mode == "action"
+    c = agent.counts
+    assert c["reasoning_calls"].tolist() == [1, 0, 0] and c["action_chunks"].tolist() == [1, 1, 1]
+    assert c["mode_switches"].tolist() == [1, 0, 0] and c["parse_failures"].sum() == 0
+    assert policy.decide_calls == 2
+    # The chunk (H = 4) is executed before the next decision: three more steps without a model call.
+    for _ in range(policy.horizon - 1):
+        agent.act(*obs())
+    assert policy.decide_calls == 2
+    # A new subtask pushes the finished one into the history.
+    script(policy, [[True, False, False], [False] * 3], {0: [reasoning("place it on blue")]})
+    agent.act(*obs(1))
+    assert agent.memory[0].history == ["pick the red block"] and agent.memory[0].subtask == "place it on blue"
+
+
+def test_malformed_sketch_retries_then_keeps_the_previous_sketch(policy):
+    bad = ['Temporal: x\nSubtask: grasp\nSpatial: y\nSketch: {"bbox": [[1, 2, 3]]}', "no fields at all"]
+    agent = fresh(
+        policy,
+        [[True, True, False], [False] * 3],
+        {0: [reasoning("first", GOOD)], 1: [bad[0], reasoning("fixed", OTHER)]},
+        config={"retries": 1},
+    )
+    agent.act(*obs())
+    c = agent.counts
+    assert c["parse_failures"].tolist() == [0, 1, 0] and c["retries"].tolist() == [0, 1, 0]
+    assert c["fallbacks"].sum() == 0 and agent.memory[1].sketch == OTHER
+    # Next decision of row 0: every attempt is malformed -> fallback keeps GOOD and the subtask.
+    for _ in range(policy.horizon - 1):
+        agent.act(*obs())
+    script(policy, [[True, False, False], [False] * 3], {0: bad})
+    agent.act(*obs())
+    assert agent.counts["fallbacks"].tolist() == [1, 0, 0] and agent.counts["parse_failures"][0] == 2
+    assert agent.memory[0].sketch == GOOD and agent.memory[0].subtask == "first"
+    assert agent.counts["forced_actions"][0] == 1  # acted on the kept sketch right away
+
+
+def test_gate_stuck_on_reasoning_is_forced_to_act(policy):
+    agent = fresh(
+        policy,
+        [[True] * 3],
+        {i: [reasoning(f"s{k}") for k in range(3)] for i in range(B)},
+        config={"max_reasoning_per_step": 2},
+    )
+    agent.act(*obs())
+    assert agent.counts["reasoning_calls"].tolist() == [2, 2, 2]
+    assert agent.counts["forced_actions"].tolist() == [1, 1, 1]
+
+
+def test_hitl_callback_sketch_is_what_gets_rendered(policy):
+    seen = []
+
+    def on_sketch(i, observation, proposed):
+        seen.append((i, proposed, observation["gt"]))
+        return OTHER if i == 2 else None
+
+    agent = fresh(
+        policy, [[False, False, True], [False] * 3], {2: [reasoning("pick", GOOD)]}, on_sketch=on_sketch
+    )
+    agent.act(*obs(), extras=[{"gt": i} for i in range(B)])
+    assert seen == [(2, GOOD, 2)]
+    assert agent.memory[2].sketch == OTHER and agent.counts["hitl_corrections"].tolist() == [0, 0, 1]
+    assert "Sketch: " + OTHER.to_json() in agent.memory[2].reasoning
+    batch = agent._batch(*obs())
+    want = to_arrays(OTHER, policy.sketch_spec, width=S, height=S)
+    np.testing.assert_array_equal(batch[SKETCH_PREFIX + "boxes"][2], want.boxes)
+    assert batch["image_mask"][:, 2].tolist() == [False, False, True]
+
+
+def test_invalid_hitl_sketch_is_rejected_and_the_proposal_kept(policy):
+    outside = Sketch(boxes=((10, 10, 500, 500),))
+    agent = fresh(
+        policy, [[True, False, False], [False] * 3], {0: [reasoning("pick")]}, on_sketch=lambda *_: outside
+    )
+    agent.act(*obs())
+    assert agent.memory[0].sketch == GOOD and agent.counts["hitl_rejected"].tolist() == [1, 0, 0]
+
+
+def test_ablations(policy):
+    agent = fresh(
+        policy,
+        [[True] * 3, [False] * 3] * 3,
+        {i: [reasoning("a", GOOD), reasoning("b", OTHER)] for i in range(B)},
+        config={"ablate": "task_level"},
+    )
+    agent.act(*obs())
+    for _ in range(policy.horizon):
+        script(policy, [[True] * 3, [False] * 3], {i: [reasoning("b", OTHER)] for i in range(B)})
+        agent.act(*obs())
+    assert all(m.sketch == GOOD and m.subtask == "b" for m in agent.memory)  # text moves on, sketch stays
+    agent = fresh(
+        policy,
+        [[True] * 3, [False] * 3],
+        {i: [reasoning("a")] for i in range(B)},
+        config={"ablate": "no_sketch"},
+    )
+    agent.act(*obs())
+    batch = agent._batch(*obs())
+    assert batch["image_mask"][:, 2].all() and not batch[SKETCH_PREFIX + "box_mask"].any()
+
+
+def test_oracle_corrector():
+    oracle = OracleCorrector(tau=0.5)
+    assert oracle(0, {"gt_sketch": GOOD}, GOOD) == GOOD
+    assert oracle(0, {"gt_sketch": GOOD}, OTHER) == GOOD  # IoU 0 -> ground truth
+    assert oracle(0, {"gt_sketch": GOOD}, Sketch()) == GOOD  # no box at all
+    near = Sketch(boxes=((11, 11, 31, 31),))
+    assert oracle(0, {"gt_sketch": GOOD}, near) == near
+    assert oracle(0, {"gt_sketch": None}, near) == near  # no usable ground truth: keep the proposal
+    with pytest.raises(KeyError, match="gt_sketch"):
+        oracle(3, {}, near)
+    with pytest.raises(ValueError, match="tau"):
+        OracleCorrector(tau=0.0)
+
+
+def test_bad_config_and_inputs(policy):
+    with pytest.raises(ValueError, match="ablate"):
+        AgentConfig(ablate="nothing")
+    with pytest.raises(ValueError, match="replan_every"):
+        AgentConfig(replan_every=0)
+    agent = fresh(policy, [[False] * 3], {})
+    with pytest.raises(ValueError, match="2 observations for 3 envs"):
+        agent.act(*(x[:2] for x in obs()))
