@@ -83,7 +83,12 @@ def bench_train(cfg: ModelConfig, batches: list[int], text_len: int, iters: int,
 
         jstep = jax.jit(step, donate_argnums=(0, 1))
         t0 = time.perf_counter()
-        compiled = jstep.lower(params, state, batch, jax.random.key(1)).compile()
+        try:
+            compiled = jstep.lower(params, state, batch, jax.random.key(1)).compile()
+        except Exception as e:  # e.g. RESOURCE_EXHAUSTED: report the row and go on with the next batch
+            rows.append(dict(batch=b, error=f"{type(e).__name__}: {str(e)[:160]}"))
+            del params, state
+            continue
         compile_s = time.perf_counter() - t0
         mem = compiled.memory_analysis()
         params, state, loss = compiled(params, state, batch, jax.random.key(1))
@@ -162,6 +167,9 @@ def main() -> None:
         for r in bench_train(
             cfg, [int(b) for b in args.batches.split(",")], args.text_len, args.iters, args.peak_tflops
         ):
+            if "error" in r:
+                print(f"{r['batch']:>5} failed: {r['error']}")
+                continue
             print(
                 f"{r['batch']:>5} {r['step_s']:>8.3f} {r['compile_s']:>9.1f} {r['peak_gib']:>9.1f} "
                 f"{r['tflops']:>8.1f} {r['mfu']:>6.1%}"

@@ -44,6 +44,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.max_len = {"pi0": 1280, "small": 768, "tiny": 448}[variant]  # total sequence incl. images
     c.data.num_workers = 0
     c.data.mode_balanced = True
+    c.data.corpora = ()  # stage 1: extra corpus dirs or LLaVA .json/.jsonl files (images relative to it)
 
     c.batch_size = {"pi0": 32, "small": 32, "tiny": 8}[variant]  # global batch
     c.grad_accumulation = {"pi0": 2, "small": 1, "tiny": 1}[variant]
@@ -73,8 +74,11 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.log_every = 10
     c.checkpoint_every = 200
     c.keep_checkpoints = 3
-    c.eval_every = 0  # > 0: closed-loop MJX evaluation every N steps
-    c.eval_num_envs = 16
+    c.tensorboard = True  # TensorBoard events under <workdir>/tensorboard (besides metrics.jsonl)
+    c.eval_every = 0  # > 0: closed-loop MJX evaluation of the live params every N steps (and at the end)
+    c.eval_num_envs = 16  # envs per task
+    c.eval_tasks = ()  # empty: data.tasks
+    c.eval_max_steps = 0  # control steps per episode; 0: each task's default
     return c
 
 

@@ -22,12 +22,13 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from sketcher_jax import checkpoints, sharding
-from sketcher_jax.data import PipelineConfig, SampleConfig, make_dataset, read_info, sample_refs
+from sketcher_jax.data import PipelineConfig, SampleConfig, read_info, stage_dataset
 from sketcher_jax.data.pipeline import device_put
 from sketcher_jax.models import LossWeights, ModelConfig, SketcherModel, get_model_config
 from sketcher_jax.models.flops import train_flops_per_sample
 from sketcher_jax.text import SequenceBuilder, Tokenizer
 from train.checkpointing import Checkpointer
+from train.metrics_log import MetricsLog
 from train.optimizer import make_optimizer
 from train.step import StepConfig, TrainState, make_train_step
 
@@ -83,6 +84,19 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
     for key in ("checkpoint_every", "log_every", "keep_checkpoints"):
         if cfg[key] < 1:
             raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")
+    if cfg.stage not in (1, 2, 3):
+        raise ConfigError(f"stage must be 1, 2 or 3, got {cfg.stage}")
+    if cfg.eval_every < 0 or cfg.eval_num_envs < 1 or cfg.eval_max_steps < 0:
+        raise ConfigError(
+            f"eval_every >= 0, eval_num_envs >= 1 and eval_max_steps >= 0 required, got "
+            f"{cfg.eval_every}, {cfg.eval_num_envs}, {cfg.eval_max_steps}"
+        )
+    if cfg.eval_every:
+        import mjx_envs
+
+        unknown = sorted(set(cfg.eval_tasks or cfg.data.tasks) - set(mjx_envs.TASKS))
+        if unknown:
+            raise ConfigError(f"eval tasks {unknown} are not MJX tasks; tasks: {sorted(mjx_envs.TASKS)}")
 
 
 def ensure_dataset(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
@@ -167,11 +181,18 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
         num_workers=cfg.data.num_workers,
         reasoning_weight=0.5 if cfg.data.mode_balanced else 1.0,
     )
-    data_iter = iter(make_dataset(data_path, seq, pcfg))
-    n_r, n_a = (len(x) for x in sample_refs(info["episodes"]))
+    dataset, epoch_size = stage_dataset(
+        cfg.stage,
+        data_path,
+        seq,
+        pcfg,
+        corpora=tuple(cfg.data.corpora),
+        cache_dir=Path(cfg.data.cache_dir).expanduser() / "corpora",
+    )
+    data_iter = iter(dataset)
     steps = cfg.num_train_steps
     if cfg.num_epochs > 0:
-        steps = max(1, cfg.num_epochs * (n_r + n_a) // cfg.batch_size)
+        steps = max(1, cfg.num_epochs * epoch_size // cfg.batch_size)
     tx, schedules = make_optimizer(cfg, total_steps=steps)
     step_cfg = StepConfig(
         perturb=cfg.augment.perturb,
@@ -223,7 +244,12 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
 
     start = int(state.step)
     bar = tqdm(total=total_micro, initial=start, desc="train", unit="step", dynamic_ncols=True)
-    metrics_file = (workdir / "metrics.jsonl").open("a")
+    metrics_log = MetricsLog(workdir, tensorboard=cfg.tensorboard)
+    evaluator = None
+    if cfg.eval_every:
+        from train.closed_loop import ClosedLoopEval
+
+        evaluator = ClosedLoopEval(cfg, model, tokenizer, data_path)
     last: dict = {}
     t_log, n_log = time.perf_counter(), 0
     try:
@@ -246,9 +272,13 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
                     "mfu": flops_per_sample * micro / dt / _peak_flops(),
                     **{f"lr/{g}": float(s(update)) for g, s in schedules.items()},
                 }
-                metrics_file.write(json.dumps(last) + "\n")
-                metrics_file.flush()
+                metrics_log.write(done, last)
                 bar.set_postfix(loss=f"{last['loss']:.4f}")
+                t_log, n_log = time.perf_counter(), 0
+            if evaluator is not None and (done % cfg.eval_every == 0 or done == total_micro):
+                scores = evaluator(state.params)
+                metrics_log.write(done, scores)
+                last.update(scores)
                 t_log, n_log = time.perf_counter(), 0
             if _Stop.requested:
                 ckpt.save(done, state, data_iter, force=True)
@@ -256,7 +286,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
             ckpt.save(done, state, data_iter, force=done == total_micro)
     finally:
         bar.close()
-        metrics_file.close()
+        metrics_log.close()
         ckpt.wait()
         ckpt.close()
     return last

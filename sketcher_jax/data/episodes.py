@@ -17,7 +17,8 @@ On-disk dataset (a directory), written atomically (a temporary sibling directory
 
 `EpisodeReader(path)` gives random access; every record is checked against its crc32 (array_record
 itself does not detect flipped bits), and a missing, incomplete or corrupt dataset raises a
-`DatasetError` naming the file and the problem. A TFDS-format writer (needs TensorFlow) is not done.
+`DatasetError` naming the file and the problem. The TFDS/RLDS format (readable with
+`tfds.builder_from_directory`) is written and read by `rlds.py` (`write_rlds`, `RLDSReader`, `convert`).
 """
 
 from __future__ import annotations

@@ -97,11 +97,13 @@ def apply_rope(x: Array, positions: Array, max_wavelength: float = 10_000.0) -> 
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
-def attention_impl(name: str, dtype) -> str | None:
-    """'auto' picks cuDNN's fused kernel on GPU for half-precision compute, XLA elsewhere."""
+def attention_impl(name: str, dtype, q_len: int = 0, kv_len: int = 0) -> str | None:
+    """'auto' picks cuDNN's fused kernel on GPU for half-precision compute, XLA elsewhere. cuDNN's
+    masked backward pass needs even query and key lengths, so odd lengths also take the XLA path."""
     if name == "auto":
         half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-        return "cudnn" if half and jax.default_backend() == "gpu" else "xla"
+        even = q_len % 2 == 0 and kv_len % 2 == 0
+        return "cudnn" if half and even and jax.default_backend() == "gpu" else "xla"
     if name not in ("xla", "cudnn"):
         raise ValueError(f"attention implementation must be 'auto', 'xla' or 'cudnn', got {name!r}")
     return name
@@ -166,7 +168,7 @@ class Attention(nn.Module):
             values,
             mask=mask[:, None],
             scale=1.0,
-            implementation=attention_impl(self.implementation, self.dtype),
+            implementation=attention_impl(self.implementation, self.dtype, q.shape[1], keys.shape[1]),
         )  # [B, T, N, H]
 
         outs, start = [], 0

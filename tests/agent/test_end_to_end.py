@@ -1,6 +1,7 @@
-"""End to end on the CPU with `tiny`: MJX demonstrations -> a few training steps -> export -> the
-evaluate CLI drives 2 envs closed loop with the agent (oracle HITL and video on). Checks the plumbing
-and that the metrics are well formed, not success."""
+"""End to end on the CPU with `tiny`: MJX demonstrations -> a few training steps (with the in-training
+closed-loop evaluation and TensorBoard events) -> export -> the evaluate CLI drives 2 envs closed loop
+with the agent (oracle HITL and video on). Checks the plumbing and that the metrics are well formed,
+not success."""
 
 import json
 
@@ -24,8 +25,22 @@ def exported(tmp_path_factory):
     cfg = stage3.get_config("tiny")
     cfg.data.path = str(root / "data")
     cfg.num_train_steps, cfg.batch_size, cfg.log_every, cfg.checkpoint_every = 3, 8, 1, 3
+    cfg.eval_every, cfg.eval_num_envs, cfg.eval_max_steps, cfg.eval_tasks = 2, 2, 3, ("stack_blocks",)
     train(cfg, root / "run")
     return export(root / "run", root / "export")
+
+
+def test_in_training_evaluation_and_tensorboard(exported):
+    run = exported.parent / "run"
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval/success_rate" in r]
+    assert [r["step"] for r in evals] == [2, 3]  # every eval_every steps and at the end
+    for r in evals:
+        assert 0.0 <= r["eval/stack_blocks/success_rate"] <= 1.0
+        assert r["eval/stack_blocks/reasoning_calls_per_episode"] >= 0 and r["eval/seconds"] > 0
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3]
+    events = list((run / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and all(e.stat().st_size > 0 for e in events)
 
 
 def test_evaluate_cli_with_a_checkpoint(exported, tmp_path):

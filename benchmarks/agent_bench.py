@@ -1,0 +1,115 @@
+"""Per-decision latency of the See-Think-Sketch-Act agent: the jitted calls `SketchAgent` makes.
+
+    python benchmarks/agent_bench.py [--variant pi0] [--batches 1,64] [--reason-tokens 192] [--iters 5]
+
+For each batch size: `decide` (sketch rendering onto the reference view + prefill over 3 images and
+the prompt + gate + the gate's decode step), `reason` (KV-cached greedy decode of the reasoning, all
+rows active; random weights rarely emit <EOR>, so it runs the full `--reason-tokens`) and `act` (an
+action chunk, 10 flow steps on the cache). Prints ms per call, reasoning tokens/s and the time to
+produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameters, random weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from sketcher_jax.agent import Policy
+from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.sketch import Sketch
+from sketcher_jax.text import Tokenizer
+
+SKETCH = Sketch(
+    boxes=((40, 60, 90, 110),), points=((65, 85),), star_points=((150, 120),), arrows=((65, 85, 150, 120),)
+)
+
+
+def _median_s(fn, *args, iters: int) -> float:
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def synthetic_batch(policy: Policy, batch: int, prompt_tokens: int, seed: int = 0) -> dict:
+    """An agent batch with random images, a sketch on every row and a random prompt of the given length."""
+    rng = np.random.default_rng(seed)
+    S, L, c = policy.image_size, policy.text_len, policy.model.config
+    img = rng.integers(0, 255, (batch, S, S, 3), dtype=np.uint8)
+    tokens = np.zeros(L, np.int32)
+    tokens[:prompt_tokens] = rng.integers(7, min(c.vocab_size, 250_000), prompt_tokens)
+    prompt = {"tokens": tokens, "input_mask": np.arange(L) < prompt_tokens, "ar_mask": np.zeros(L, bool)}
+    sk = policy.sketch_fields(SKETCH, S, S)
+    return policy.batch(
+        img, img, img, np.ones(batch, bool), [sk] * batch, [prompt] * batch, np.zeros((batch, 13), np.float32)
+    )
+
+
+def bench(variant: str, batches: list[int], reason_tokens: int, prompt_tokens: int, iters: int) -> list[dict]:
+    cfg = get_model_config(variant).replace(param_dtype="bfloat16")
+    model = SketcherModel(cfg)
+    params = jax.jit(model.init)(jax.random.key(0))
+    max_len = cfg.image_tokens + prompt_tokens + reason_tokens + 2 + 1 + cfg.action_horizon
+    policy = Policy(model, params, Tokenizer(), max_len=max_len, max_reasoning_tokens=reason_tokens)
+    rows = []
+    for b in batches:
+        batch = synthetic_batch(policy, b, prompt_tokens)
+        force = np.zeros(b, bool)
+        active = np.ones(b, bool)
+        temp = np.zeros(b, np.float32)
+        cache, logits, _, state = policy.decide(params, batch, force)
+        key = jax.random.key(1)
+        decide_s = _median_s(policy.decide, params, batch, force, iters=iters)
+        reason_s = _median_s(policy.reason, params, cache, logits, key, active, temp, iters=iters)
+        _, lengths = policy.reason(params, cache, logits, key, active, temp)
+        act_s = _median_s(policy.act, params, cache, state, key, iters=iters)
+        n = int(np.max(np.asarray(lengths)))
+        rows.append(
+            dict(
+                batch=b,
+                prefix_tokens=cfg.image_tokens + prompt_tokens,
+                decide_ms=1e3 * decide_s,
+                reason_ms=1e3 * reason_s,
+                tokens=n,
+                token_ms=1e3 * reason_s / max(n, 1),
+                tokens_per_s=b * n / reason_s,
+                sketch_s=decide_s + reason_s,
+                act_ms=1e3 * act_s,
+                peak_gib=(jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**30,
+            )
+        )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="pi0")
+    ap.add_argument("--batches", default="1,64")
+    ap.add_argument("--reason-tokens", type=int, default=192)
+    ap.add_argument("--prompt-tokens", type=int, default=48)
+    ap.add_argument("--iters", type=int, default=5)
+    a = ap.parse_args()
+    dev = jax.devices()[0]
+    print(f"device: {dev.device_kind}, jax {jax.__version__}, variant {a.variant} (bf16 params)")
+    rows = bench(a.variant, [int(x) for x in a.batches.split(",")], a.reason_tokens, a.prompt_tokens, a.iters)
+    print(
+        f"{'batch':>5} {'prefix':>6} {'decide ms':>9} {'reason ms':>9} {'tokens':>6} {'ms/token':>8} "
+        f"{'tokens/s':>9} {'s/sketch':>8} {'act ms':>7} {'peak GiB':>8}"
+    )
+    for r in rows:
+        print(
+            f"{r['batch']:>5} {r['prefix_tokens']:>6} {r['decide_ms']:>9.1f} {r['reason_ms']:>9.1f} "
+            f"{r['tokens']:>6} {r['token_ms']:>8.2f} {r['tokens_per_s']:>9.0f} {r['sketch_s']:>8.2f} "
+            f"{r['act_ms']:>7.1f} {r['peak_gib']:>8.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
