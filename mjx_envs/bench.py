@@ -160,10 +160,14 @@ def main(argv=None) -> None:
     for n in (int(x) for x in a.envs.split(",")):
         d = batched_data(m, n)
         d = d.replace(ctrl=jnp.asarray(np.random.default_rng(0).uniform(-0.2, 0.1, (n, m.nu)), jnp.float32))
-        sps = float("nan")
-        if not a.skip_physics:
-            sps = n * a.steps / _time(rollout, d, reps=2)
-        fps = n / _time(render, d)
+        sps = fps = float("nan")
+        try:  # one size running out of memory must not hide the others
+            if not a.skip_physics:
+                sps = n * a.steps / _time(rollout, d, reps=2)
+            fps = n / _time(render, d)
+        except Exception as e:
+            print(f"{n:>6} failed after physics {sps:.0f} steps/s: {type(e).__name__}: {str(e)[:120]}")
+            continue
         print(f"{n:>6} {sps:>16.0f} {fps:>10.1f} {fps * len(cams):>10.1f} {1e3 / fps:>9.2f}", flush=True)
 
 

@@ -47,6 +47,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import numpy as np
+import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 MESH_AXES: tuple[str, str, str] = ("data", "fsdp", "tensor")
@@ -174,6 +175,24 @@ def init_sharded(
     shardings = logical_sharding(jax.eval_shape(init_fn, *args), mesh, rules)
     params = jax.jit(lambda *a: nn.unbox(init_fn(*a)), out_shardings=shardings)(*args)
     return params, shardings
+
+
+def optimizer_sharding(tx: Any, opt_state: Any, param_sharding: Any, mesh: Mesh) -> Any:
+    """Shardings of an optax state: every param-shaped leaf (Adam moments, EMA, accumulators) follows
+    its param's sharding, everything else (step counts) is replicated. `opt_state` may be abstract
+    (`jax.eval_shape(tx.init, params)`). Use as `jax.jit(tx.init, out_shardings=...)`: left to itself
+    the compiler replicates `zeros_like(param)` (nothing ties it to the param's sharding)."""
+    from optax.transforms._masking import MaskedNode  # frozen groups of multi_transform
+
+    rep = replicated(mesh)
+    return optax.tree_map_params(
+        tx,
+        lambda leaf, sh: leaf if isinstance(leaf, MaskedNode) else sh,
+        opt_state,
+        param_sharding,
+        transform_non_params=lambda _: rep,
+        is_leaf=lambda x: isinstance(x, (MaskedNode, jax.sharding.Sharding)),
+    )
 
 
 def unsharded_large_leaves(shardings_tree: Any, abstract_tree: Any, min_size: int = 2**20) -> list[str]:

@@ -176,3 +176,26 @@ def test_so400m_nothing_large_replicated():
     shardings = sharding.logical_sharding(abstract, mesh)
     assert sharding.unsharded_large_leaves(shardings, abstract) == []
     assert shardings["params"]["encoder"]["blocks"]["mlp"]["fc1"]["kernel"].spec == P(None, "fsdp", "tensor")
+
+
+def test_optimizer_state_follows_param_sharding():
+    """Adam moments of the stage-3 optimiser (multi_transform with a frozen group, MultiSteps) are
+    sharded like their params; without explicit out_shardings the compiler replicates them."""
+    from configs import stage3
+    from sketcher_jax.models import SketcherModel, get_model_config
+    from train.optimizer import make_optimizer
+
+    cfg = stage3.get_config("tiny")
+    cfg.grad_accumulation = 2
+    model = SketcherModel(get_model_config("tiny"))
+    mesh = sharding.make_mesh(data=1, fsdp=8)
+    param_sh = sharding.logical_sharding(model.abstract_params(), mesh)
+    params = jax.jit(model.init, out_shardings=param_sh)(jax.random.key(0))
+    tx, _ = make_optimizer(cfg, total_steps=10)
+    opt_sh = sharding.optimizer_sharding(tx, jax.eval_shape(tx.init, params), param_sh, mesh)
+    opt = jax.jit(tx.init, out_shardings=opt_sh)(params)
+    assert sharding.unsharded_large_leaves(opt_sh, opt, min_size=4096) == []
+    split = [x for x in jax.tree.leaves(opt) if not x.is_fully_replicated]
+    assert len(split) > 20 and all(len(x.sharding.device_set) == 8 for x in split)
+    naive = jax.jit(tx.init)(params)
+    assert sum(not x.is_fully_replicated for x in jax.tree.leaves(naive)) < len(split)

@@ -207,10 +207,11 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
         params, _, _ = checkpoints.load_export(cfg.init_from, shardings=param_sh)
     else:
         params = jax.jit(model.init, out_shardings=param_sh)(jax.random.key(cfg.seed))
+    opt_sh = sharding.optimizer_sharding(tx, jax.eval_shape(tx.init, params), param_sh, mesh)
     state = TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
-        opt_state=jax.jit(tx.init)(params),
+        opt_state=jax.jit(tx.init, out_shardings=opt_sh)(params),
         ema_params=jax.tree.map(jnp.copy, params) if cfg.optimizer.ema_decay > 0 else None,
     )
     # Params (and the Adam moments that follow them) keep their logical sharding; scalars such as the
@@ -244,7 +245,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
 
     start = int(state.step)
     bar = tqdm(total=total_micro, initial=start, desc="train", unit="step", dynamic_ncols=True)
-    metrics_log = MetricsLog(workdir, tensorboard=cfg.tensorboard)
+    metrics_log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=jax.process_index() == 0)
     evaluator = None
     if cfg.eval_every:
         from train.closed_loop import ClosedLoopEval
@@ -301,6 +302,14 @@ def _peak_flops() -> float:
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "configs/stage3.py[:variant]", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory (checkpoints, metrics, assets)")
+_DISTRIBUTED = flags.DEFINE_bool(
+    "distributed", False, "multi-host: call jax.distributed.initialize() first (TPU pods, SLURM, MPI, K8s)"
+)
+_COORDINATOR = flags.DEFINE_string(
+    "coordinator_address", None, "multi-host elsewhere: host:port of process 0"
+)
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "multi-host elsewhere: number of processes")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "multi-host elsewhere: this process's index")
 
 
 def main(argv) -> None:
@@ -308,6 +317,8 @@ def main(argv) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if _WORKDIR.value is None:
         raise app.UsageError("--workdir is required")
+    if _DISTRIBUTED.value:
+        jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     last = train(_CONFIG.value, _WORKDIR.value)
     print(json.dumps(last))
 

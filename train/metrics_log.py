@@ -9,18 +9,21 @@ from pathlib import Path
 
 
 class MetricsLog:
-    """`write(step, metrics)` appends a row to metrics.jsonl and one scalar per key to TensorBoard."""
+    """`write(step, metrics)` appends a row to metrics.jsonl and one scalar per key to TensorBoard.
+    With `enabled=False` (every process but the first of a multi-host run) it writes nothing."""
 
-    def __init__(self, workdir: Path, *, tensorboard: bool = True):
+    def __init__(self, workdir: Path, *, tensorboard: bool = True, enabled: bool = True):
         self.path = Path(workdir) / "metrics.jsonl"
-        self._file = self.path.open("a")
+        self._file = self.path.open("a") if enabled else None
         self._tb = None
-        if tensorboard:
+        if tensorboard and enabled:
             from tensorboardX import SummaryWriter
 
             self._tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
 
     def write(self, step: int, metrics: dict[str, float]) -> None:
+        if self._file is None:
+            return
         self._file.write(json.dumps({"step": step, **metrics}) + "\n")
         self._file.flush()
         if self._tb is not None:
@@ -30,6 +33,7 @@ class MetricsLog:
             self._tb.flush()
 
     def close(self) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
         if self._tb is not None:
             self._tb.close()
