@@ -7,13 +7,23 @@ Action (f32[5], absolute targets, see `ACTION_LAYOUT`):
 
 Control runs at 1 / (timestep * n_substeps) Hz (default 10 Hz: 20 substeps of 5 ms).
 
-`State.info` holds: rng (the episode key, reserved for disturbances), step (int32), subtask (int32:
+`State.info` holds: rng (the episode key; disturbances draw from it), step (int32), subtask (int32:
 index of the first incomplete subtask, == S when all are done), subtask_done (bool[S], monotone; a
-subtask completes when its relation holds and the fingers are open), success_step (int32, first step
-at which the task was solved, -1 before), failed (bool, physics blow-up), and the task variables under
-'task' (e.g. 'objs': int32[K], the object ids of the task's roles). `State.metrics` holds float32
-success, failed, subtask_done (f32[S]) and penetration (deepest contact, m). Once `done` (physics
-failure, or success when `done_on_success`), `step` returns the state unchanged.
+subtask completes when its relation holds and the fingers are open, a task's "pick" subtasks while
+holding; subtasks a task leaves inactive in an episode start done), success_step (int32, first step
+at which the task was solved, -1 before), failed (bool, physics blow-up), disturb_step (int32, the step
+at which a disturbance is scheduled, -1 for none) and disturbed (bool, it happened), and the task
+variables under 'task' (e.g. 'objs': int32[K], the object ids of the task's roles). `State.metrics`
+holds float32 success, failed, subtask_done (f32[S]) and penetration (deepest contact, m). Once `done`
+(physics failure, or success when `done_on_success`), `step` returns the state unchanged.
+
+Disturbances (`EnvConfig.disturb_prob` > 0; off by default): with that probability per episode, a step
+is drawn uniformly from `disturb_window`; the control step that reaches it starts by teleporting the
+current subtask's object to a free spot (the one of `DISTURB_CANDIDATES` random spots farthest from
+every other object, fixture, the gripper and its old place), upright and at rest, unless the task is
+already solved. The expert sees `info['disturbed']` with `info['step'] == info['disturb_step']` and
+replans; a dataset marks that step as a scene change. Episodes then get `DISTURB_EXTRA_STEPS` more
+steps (`TabletopEnv.max_steps`).
 """
 
 from __future__ import annotations
@@ -49,7 +59,7 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Env knobs: control rate, image size for ground-truth sketches, failure thresholds."""
+    """Env knobs: control rate, image size for ground-truth sketches, failure thresholds, disturbances."""
 
     n_substeps: int = 20
     image_width: int = 224
@@ -59,12 +69,30 @@ class EnvConfig:
     done_on_success: bool = False
     layout_jitter: float = 0.01  # cell-centre jitter (m)
     yaw_range: float = 0.4  # initial object yaw in [-yaw_range, yaw_range] (rad)
+    disturb_prob: float = 0.0  # probability per episode of one disturbance (object teleported)
+    disturb_window: tuple[int, int] = (10, 40)  # control steps [lo, hi] the disturbance step is drawn from
+
+    def __post_init__(self):
+        if not 0.0 <= self.disturb_prob <= 1.0:
+            raise ValueError(f"disturb_prob must be in [0, 1], got {self.disturb_prob}")
+        lo, hi = self.disturb_window
+        if not 1 <= lo <= hi:
+            raise ValueError(f"disturb_window must be (lo, hi) with 1 <= lo <= hi, got {self.disturb_window}")
+        if self.n_substeps < 1 or self.image_width < 1 or self.image_height < 1:
+            raise ValueError(
+                f"n_substeps and image sizes must be >= 1, got {self.n_substeps}, "
+                f"{self.image_width}x{self.image_height}"
+            )
 
 
 # Layout grid: objects go to distinct cells, spaced so open fingers clear a neighbour.
 GRID_X = (-0.10, 0.0, 0.10)
 GRID_Y = (-0.18, -0.06, 0.06, 0.18)
 GRID_DY = 0.12
+# Disturbance spots are drawn in this region (visible and reachable).
+DISTURB_LO, DISTURB_HI = (-0.13, -0.22), (0.13, 0.22)
+DISTURB_CANDIDATES = 32
+DISTURB_EXTRA_STEPS = 40  # episodes with disturbances get this many more control steps (replanning)
 
 
 class TabletopEnv:
@@ -85,6 +113,15 @@ class TabletopEnv:
         self.obj_qadr = np.array([m.jnt_qposadr[m.joint(f"obj{i}").id] for i in range(self.num_objects)])
         self.obj_vadr = np.array([m.jnt_dofadr[m.joint(f"obj{i}").id] for i in range(self.num_objects)])
         self.obj_body = np.array([m.body(f"obj{i}").id for i in range(self.num_objects)])
+        self.fixtures = tuple(self.scene_config.fixtures)
+        self.num_fixtures = len(self.fixtures)
+        self.fix_body = np.array([m.body(f"fix{i}").id for i in range(self.num_fixtures)], np.int64)
+        self.fix_mocap = np.asarray(m.body_mocapid, np.int64)[self.fix_body]
+        self.fix_footprint = np.array([f.footprint for f in self.fixtures], np.float32).reshape(-1, 2)
+        self.fix_top = np.array([f.top for f in self.fixtures], np.float32)  # f32[F]
+        self.fix_colors = tuple(f.color for f in self.fixtures)
+        self._is_pick = np.zeros(task.num_subtasks, bool)
+        self._is_pick[list(task.pick_subtasks)] = True
         self.ego_cam = m.camera(scene.EGO_CAMERA).id
         self.ego_fovy = float(m.cam_fovy[self.ego_cam])
         self.dt = float(m.opt.timestep) * self.config.n_substeps
@@ -96,6 +133,11 @@ class TabletopEnv:
         self._nbr = {
             s: np.where((col + s >= 0) & (col + s < ny), np.arange(len(cells)) + s, -1) for s in (-1, 1)
         }
+
+    @property
+    def max_steps(self) -> int:
+        """Control steps an episode gets: the task's, plus `DISTURB_EXTRA_STEPS` with disturbances on."""
+        return self.task.max_steps + (DISTURB_EXTRA_STEPS if self.config.disturb_prob > 0 else 0)
 
     # -- geometry helpers (jittable) ---------------------------------------------------------------
 
@@ -123,6 +165,19 @@ class TabletopEnv:
         mat = self.obj_mat(data)
         return jnp.arctan2(mat[:, 1, 0], mat[:, 0, 0])
 
+    def fix_pos(self, data: mjx.Data) -> jax.Array:
+        """f32[F, 3] fixture origins (centre of the footprint, at table height)."""
+        return data.xpos[self.fix_body]
+
+    def current_subtask(self, info: dict) -> jax.Array:
+        """int32[]: the subtask being worked on, the episode's last one once all are done."""
+        last = jnp.sum(self.task.active_subtasks(info["task"]).astype(jnp.int32)) - 1
+        return jnp.minimum(info["subtask"], last)
+
+    def is_pick(self) -> np.ndarray:
+        """bool[S]: subtasks that complete while the object is held (no release needed)."""
+        return self._is_pick
+
     def penetration(self, data: mjx.Data) -> jax.Array:
         """f32[] deepest active contact penetration (m, >= 0)."""
         con = data._impl.contact
@@ -132,7 +187,12 @@ class TabletopEnv:
 
     # -- reset / step ------------------------------------------------------------------------------
 
-    def _layout(self, rng: jax.Array, reserve: int) -> jax.Array:
+    @property
+    def cells(self) -> np.ndarray:
+        """f32[C, 2] layout grid cell centres (row-major: x rows of `GRID_Y` columns)."""
+        return self._cells
+
+    def grid_layout(self, rng: jax.Array, reserve: int) -> jax.Array:
         """f32[N, 2] object xy on distinct jittered grid cells; slot 0's +reserve y-neighbour stays free."""
         k0, k1, k2 = jax.random.split(rng, 3)
         ncell = len(self._cells)
@@ -154,9 +214,7 @@ class TabletopEnv:
         """A fresh episode: random task variables (which colour plays which role) and layout."""
         rng, k_task, k_lay, k_yaw = jax.random.split(rng, 4)
         tvars = self.task.sample_vars(k_task, self.num_objects)
-        perm = tvars["perm"]  # int32[N]: slot j of the layout holds object perm[j]
-        slot_xy = self._layout(k_lay, self.task.layout_reserve)
-        xy = jnp.zeros((self.num_objects, 2)).at[perm].set(slot_xy)
+        xy, fix_xy, tvars = self.task.layout(self, k_lay, tvars)
         yaw = jax.random.uniform(k_yaw, (self.num_objects,), minval=-1.0, maxval=1.0) * self.config.yaw_range
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         qpos = qpos.at[0:3].set(jnp.asarray(scene.HOME)).at[4:6].set(scene.FINGER_OPEN)
@@ -166,19 +224,24 @@ class TabletopEnv:
         qpos = qpos.at[qadr].set(jnp.concatenate([pos, quat], axis=1))
         ctrl = jnp.concatenate([jnp.asarray(scene.HOME), jnp.zeros(1), jnp.full(2, scene.FINGER_OPEN)])
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos, ctrl=ctrl)
+        if self.num_fixtures:
+            fix = jnp.concatenate([fix_xy, jnp.zeros((self.num_fixtures, 1))], axis=1)
+            data = data.replace(mocap_pos=data.mocap_pos.at[self.fix_mocap].set(fix))
         # Position kinematics only (bodies, geoms, cameras): much cheaper to compile than mjx.forward,
         # and mjx.step recomputes everything from qpos/qvel anyway.
         for fn in (mjx.kinematics, mjx.com_pos, mjx.camlight):
             data = fn(self.mjx_model, data)
         tvars = self.task.after_reset(self, data, tvars)
-        nsub = self.task.num_subtasks
+        inactive = ~self.task.active_subtasks(tvars)  # trailing subtasks this episode does not use
         info = {
             "rng": rng,
             "step": jnp.zeros((), jnp.int32),
-            "subtask": jnp.zeros((), jnp.int32),
-            "subtask_done": jnp.zeros((nsub,), bool),
+            "subtask": jnp.sum(jnp.cumprod(inactive.astype(jnp.int32))).astype(jnp.int32),
+            "subtask_done": inactive,
             "success_step": jnp.full((), -1, jnp.int32),
             "failed": jnp.zeros((), bool),
+            "disturb_step": self._disturb_step(rng),
+            "disturbed": jnp.zeros((), bool),
             "task": tvars,
         }
         metrics = self._metrics(data, info, jnp.zeros((), bool))
@@ -194,6 +257,15 @@ class TabletopEnv:
     def step(self, state: State, action: jax.Array) -> State:
         """Advance one control step (n_substeps physics steps) with absolute targets f32[5]."""
         data = state.data.replace(ctrl=self.action_to_ctrl(action))
+        disturbed = state.info["disturbed"]
+        if self.config.disturb_prob > 0:
+            hit = (
+                (state.info["disturb_step"] == state.info["step"] + 1)
+                & (state.info["success_step"] < 0)
+                & (state.info["subtask"] < self.task.num_subtasks)
+            )
+            data = self._teleport(state, data, hit)
+            disturbed = disturbed | hit
 
         def substep(d, _):
             d = mjx.step(self.mjx_model, d)
@@ -207,13 +279,18 @@ class TabletopEnv:
         released = self.finger_opening(data) > 0.6 * scene.FINGER_OPEN
         nsub = self.task.num_subtasks
         current = state.info["subtask"]
-        newly = cond & released & (jnp.arange(nsub) <= current)
+        newly = cond & (released | jnp.asarray(self._is_pick)) & (jnp.arange(nsub) <= current)
         done_flags = state.info["subtask_done"] | newly
         subtask = jnp.sum(jnp.cumprod(done_flags.astype(jnp.int32)))
         success = jnp.all(cond) & released & ~failed
         success_step = jnp.where((state.info["success_step"] < 0) & success, step, state.info["success_step"])
         info.update(
-            step=step, subtask=subtask, subtask_done=done_flags, success_step=success_step, failed=failed
+            step=step,
+            subtask=subtask,
+            subtask_done=done_flags,
+            success_step=success_step,
+            failed=failed,
+            disturbed=disturbed,
         )
         metrics = self._metrics(data, info, success)
         done = failed | (success & self.config.done_on_success)
@@ -232,6 +309,53 @@ class TabletopEnv:
         )
         # Frozen once done (the failure flag and metrics stay as they were at termination).
         return jax.tree.map(lambda old, nw: jnp.where(state.done > 0, old, nw), state, new)
+
+    # -- disturbances -------------------------------------------------------------------------------
+
+    def _disturb_step(self, rng: jax.Array) -> jax.Array:
+        """int32[]: the step of this episode's disturbance, -1 for none (always -1 when they are off)."""
+        if self.config.disturb_prob <= 0:
+            return jnp.full((), -1, jnp.int32)
+        k_on, k_step = jax.random.split(jax.random.fold_in(rng, 1))
+        lo, hi = self.config.disturb_window
+        on = jax.random.bernoulli(k_on, self.config.disturb_prob)
+        return jnp.where(on, jax.random.randint(k_step, (), lo, hi + 1), -1).astype(jnp.int32)
+
+    def free_spot(self, rng: jax.Array, data: mjx.Data, obj: jax.Array) -> jax.Array:
+        """f32[2]: of `DISTURB_CANDIDATES` random xy, the one farthest (clearance) from every other object,
+        every fixture, the gripper and `obj`'s own place."""
+        cand = jax.random.uniform(
+            rng, (DISTURB_CANDIDATES, 2), minval=jnp.asarray(DISTURB_LO), maxval=jnp.asarray(DISTURB_HI)
+        )
+        size = jnp.asarray(self.obj_size)
+        radius = jnp.linalg.norm(size[:, :2], axis=1)  # f32[N] footprint circumradius
+        pos = self.obj_pos(data)[:, :2]
+        d_obj = jnp.linalg.norm(cand[:, None] - pos[None], axis=-1) - radius[None] - radius[obj]
+        d_obj = jnp.where(jnp.arange(self.num_objects)[None] == obj, d_obj - 0.05, d_obj)  # move it for real
+        clear = jnp.min(d_obj, axis=1)
+        if self.num_fixtures:
+            rel = jnp.abs(cand[:, None] - self.fix_pos(data)[None, :, :2]) - jnp.asarray(self.fix_footprint)
+            d_fix = jnp.max(rel, axis=-1) - radius[obj]  # outside distance of the footprint rectangle
+            clear = jnp.minimum(clear, jnp.min(d_fix, axis=1))
+        d_ee = jnp.linalg.norm(cand - self.ee_pos(data)[:2], axis=1) - 0.07
+        clear = jnp.minimum(clear, d_ee)
+        return cand[jnp.argmax(clear)]
+
+    def _teleport(self, state: State, data: mjx.Data, hit: jax.Array) -> mjx.Data:
+        """`data` with the current subtask's object moved to a free spot, upright and at rest, where `hit`."""
+        k = self.current_subtask(state.info)
+        obj, _, _ = self.task.goal(self, state.data, state.info["task"], k)
+        xy = self.free_spot(jax.random.fold_in(state.info["rng"], 2), state.data, obj)
+        yaw = self.obj_yaw(state.data)[obj]
+        z = jnp.asarray(self.obj_half)[obj] + 1e-4
+        pose = jnp.concatenate(
+            [xy, z[None], jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])]
+        )
+        qadr = jnp.asarray(self.obj_qadr)[obj] + jnp.arange(7)
+        vadr = jnp.asarray(self.obj_vadr)[obj] + jnp.arange(6)
+        qpos = data.qpos.at[qadr].set(jnp.where(hit, pose, data.qpos[qadr]))
+        qvel = data.qvel.at[vadr].set(jnp.where(hit, 0.0, data.qvel[vadr]))
+        return data.replace(qpos=qpos, qvel=qvel)
 
     # -- internals ---------------------------------------------------------------------------------
 
@@ -262,9 +386,13 @@ class TabletopEnv:
         return self.task.instruction(self, _host(task_vars), seed)
 
     def subtask_text(self, task_vars: dict, k: int) -> str:
-        """Text of subtask `k` (clipped to the last one) for one env."""
-        k = min(int(k), self.task.num_subtasks - 1)
-        return self.task.subtask_texts(self, _host(task_vars))[k]
+        """Text of subtask `k` (clipped to the episode's last one) for one env."""
+        texts = self.task.subtask_texts(self, _host(task_vars))
+        return texts[min(int(k), len(texts) - 1)]
+
+    def num_subtasks_of(self, task_vars: dict) -> int:
+        """How many subtasks one env's episode uses (<= task.num_subtasks; the rest start done)."""
+        return int(np.sum(np.asarray(self.task.active_subtasks(_host(task_vars)))))
 
 
 def _host(tree):

@@ -94,12 +94,14 @@ def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
     return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
 
 
-def _final(state) -> dict[str, np.ndarray]:
+def _final(env, state) -> dict[str, np.ndarray]:
     return {
         "success": np.asarray(state.metrics["success"]) > 0,
         "failed": np.asarray(state.info["failed"]),
         "sub": np.asarray(state.info["subtask_done"], np.float64),
+        "active": np.asarray(jax.vmap(env.task.active_subtasks)(state.info["task"]), bool),
         "len": np.asarray(state.info["success_step"]),
+        "disturbed": np.asarray(state.info["disturbed"]),
     }
 
 
@@ -114,6 +116,11 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
     """The metrics dict shared by every policy: success with CI, subtasks, failures, lengths."""
     cat = {k: np.concatenate([f[k] for f in finals])[:num_envs] for k in finals[0]}
     success, failed, sub, lengths = cat["success"], cat["failed"], cat["sub"], cat["len"]
+    active = cat["active"]  # episodes may use fewer subtasks (tidy_table): unused ones do not count
+    used = active.sum(axis=0)
+    per_subtask = [
+        float((sub[:, j] * active[:, j]).sum() / used[j]) if used[j] else None for j in range(len(used))
+    ]
     k = int(success.sum())
     lo, hi = wilson_interval(k, num_envs)
     ok_len = lengths[success & (lengths > 0)]
@@ -124,7 +131,9 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "success_ci95": [lo, hi],
         "num_success": k,
         "failure_rate": float(failed.mean()),
-        "subtask_completion": sub.mean(axis=0).tolist(),
+        "subtask_completion": per_subtask,
+        "subtask_completion_mean": float((sub * active).sum() / max(active.sum(), 1)),
+        "disturbed_rate": float(cat["disturbed"].mean()),
         "episode_length_mean": float(ok_len.mean()) if ok_len.size else None,
         "episode_length_median": float(np.median(ok_len)) if ok_len.size else None,
         "episode_lengths": [int(x) if s else None for x, s in zip(lengths, success)],
@@ -185,7 +194,7 @@ def evaluate_expert(
                 bar.update(1)
         jax.block_until_ready(state)
         run_s += time.time() - t1
-        finals.append(_final(state))
+        finals.append(_final(env, state))
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -311,7 +320,7 @@ def evaluate_agent(
             timers[k] += local[k]
         for k in COUNTERS:
             counts[k].append(agent.counts[k])
-        finals.append(_final(state))
+        finals.append(_final(env, state))
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -360,7 +369,8 @@ def main(argv=None) -> int:
     )
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the task's)")
+    p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the env's)")
+    p.add_argument("--disturb", type=float, default=0.0, help="probability per episode of a disturbance")
     p.add_argument("--out", default="metrics.json")
     p.add_argument("--chunk", type=int, default=32, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--no-progress", action="store_true")
@@ -379,8 +389,8 @@ def main(argv=None) -> int:
     if a.policy == "expert":
         if a.hitl or a.ablate:
             p.error("--hitl and --ablate apply to a model policy, not to the expert")
-        env = mjx_envs.make(a.task)
-        steps = a.max_steps or env.task.max_steps
+        env = mjx_envs.make(a.task, disturb_prob=a.disturb)
+        steps = a.max_steps or env.max_steps
         metrics = evaluate_expert(
             env, a.num_envs, a.seed, steps, not a.no_progress, a.chunk, video=a.video, video_envs=a.video_envs
         )
@@ -391,8 +401,8 @@ def main(argv=None) -> int:
             p.error(f"--policy must be 'expert' or an export directory; {a.policy!r} is neither")
         policy = Policy.load(a.policy)
         S = policy.image_size
-        env = mjx_envs.make(a.task, image_width=S, image_height=S)
-        steps = a.max_steps or env.task.max_steps
+        env = mjx_envs.make(a.task, image_width=S, image_height=S, disturb_prob=a.disturb)
+        steps = a.max_steps or env.max_steps
         metrics = evaluate_agent(
             env,
             policy,
@@ -412,7 +422,7 @@ def main(argv=None) -> int:
     lo, hi = metrics["success_ci95"]
     print(
         f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
-        f"subtasks {np.round(metrics['subtask_completion'], 3).tolist()} -> {a.out}"
+        f"subtasks {[None if x is None else round(x, 3) for x in metrics['subtask_completion']]} -> {a.out}"
     )
     return 0
 

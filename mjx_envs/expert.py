@@ -7,7 +7,11 @@ Each subtask k of the task is "move object `obj` to `goal` (and turn it by `dyaw
   -> LOWER -> RELEASE (open, wait) -> RETREAT up -> APPROACH of the env's current subtask ... -> DONE
 
 A failed grasp (object not lifted) goes to RETREAT and retries; a failed placement is retried because
-the next subtask is taken from the env's `info['subtask']`, which only advances on completion. The
+the next subtask is taken from the env's `info['subtask']`, which only advances on completion. A "pick"
+subtask (`task.pick_subtasks`) is done once the object is lifted: from LIFT on, the expert switches to
+the env's next subtask (the same object's placement) and carries on without letting go. After a
+disturbance (`info['disturbed']` at `info['disturb_step']`: an object was moved) the expert replans:
+anywhere between DESCEND and LOWER it goes to RETREAT (open, up) and then approaches afresh. The
 commanded target moves towards the phase's waypoint at a bounded speed; phases end when the measured
 tool centre point reaches the waypoint (or on a per-phase timeout). Output: absolute actions f32[5].
 """
@@ -55,7 +59,9 @@ def act(env, state, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     task, d = env.task, state.data
     nsub = task.num_subtasks
     env_k = state.info["subtask"]
-    k = jnp.where(es.phase == APPROACH, jnp.minimum(env_k, nsub - 1), es.k)
+    # Latch the env's subtask when approaching; after a completed pick, take its placement subtask.
+    picked = jnp.asarray(env.is_pick())[es.k] & (es.phase >= LIFT) & (es.phase <= LOWER) & (env_k > es.k)
+    k = jnp.where((es.phase == APPROACH) | picked, env.current_subtask(state.info), es.k)
     obj, goal, dyaw = task.goal(env, d, state.info["task"], k)
     p = env.obj_pos(d)[obj]
     half = jnp.asarray(env.obj_half)[obj]
@@ -117,6 +123,8 @@ def act(env, state, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     lifted = p[2] > half + 0.03
     nxt = jnp.where(advance & (es.phase == LIFT) & ~lifted, RETREAT, nxt)  # lost the object: retry
     nxt = jnp.where(advance & (es.phase == RETREAT), APPROACH, nxt)
+    disturbed = state.info["disturbed"] & (state.info["disturb_step"] == state.info["step"])
+    nxt = jnp.where(disturbed & (es.phase >= DESCEND) & (es.phase <= LOWER), RETREAT, nxt)  # replan
     nxt = jnp.where((nxt == APPROACH) & (env_k >= nsub), DONE, nxt)
     nxt = jnp.where(es.phase == DONE, DONE, nxt)
     changed = nxt != es.phase

@@ -1,7 +1,7 @@
 """Annotated expert demonstrations from the MJX tabletop suite, written as a sketcher episode dataset.
 
     python -m mjx_envs.generate --task place_a2b_left [--task stack_blocks ...] --episodes 100 --out DIR \
-        [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--overwrite] [--no-progress]
+        [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--disturb P] [--overwrite] [--no-progress]
 
 Why: the model trains on (ego + wrist images, proprio, action) trajectories annotated with subtasks,
 Visual Sketches and reasoning. In simulation all of that comes from ground truth, so no automatic
@@ -15,7 +15,12 @@ holds the observation of state t and the action sent from it. An episode ends `S
 the first successful state; episodes with a physics failure, without success within `max_steps`, or with
 an unusable ground truth are dropped (and counted). Subtasks come from the env's subtask index (steps
 after success belong to the last subtask); each sketch is the ground truth at its subtask's first step;
-reasoning comes from templates grounded in the object colours and the subtask texts.
+reasoning comes from templates grounded in the object colours and the subtask texts. Tasks whose
+episodes use fewer subtasks than `task.num_subtasks` (tidy_table) are annotated with the ones they use.
+
+Disturbances (`--disturb P`, `EnvConfig.disturb_prob`): with probability P an episode has one object
+moved mid-episode (the expert replans); that step is recorded as a scene change of the annotation
+(`Annotation.scene_changes`), which makes it a reasoning sample (re-plan of the running subtask).
 
 Determinism: episode i of a task depends only on (seed, task, i) (its env key is folded in, its text
 paraphrases come from a numpy generator seeded likewise), so the same seed gives identical arrays.
@@ -65,19 +70,23 @@ GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the 
 # -- compiled rollout ---------------------------------------------------------------------------------
 
 
-@functools.cache
-def _rollout_fns(task: str, image_size: int):
-    """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process.
+def _rollout_fns(task: str, image_size: int, disturb: float = 0.0):
+    """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
+    and (task, image size, disturbance probability).
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
+    return _build_rollout_fns(str(task), int(image_size), float(disturb))
+
+
+@functools.cache
+def _build_rollout_fns(task: str, image_size: int, disturb: float):
     from mjx_envs.render import Renderer
 
-    env = mjx_envs.make(task, image_width=image_size, image_height=image_size)
+    env = mjx_envs.make(task, image_width=image_size, image_height=image_size, disturb_prob=disturb)
     renderer = Renderer(
         env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
     )
-    nsub = env.task.num_subtasks
 
     def reset_one(rng):
         s = env.reset(rng)
@@ -87,7 +96,7 @@ def _rollout_fns(task: str, image_size: int):
         """Record state t (images, proprio, GT) and the expert's action a_t, then step to t + 1."""
         images = renderer.render(s.data)
         gt = sketch_gt.gt_arrays(env, s)
-        k = jnp.minimum(s.info["subtask"], nsub - 1)
+        k = env.current_subtask(s.info)
         obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
         action, es = expert.act(env, s, es)
         nxt = env.step(s, action)
@@ -99,6 +108,7 @@ def _rollout_fns(task: str, image_size: int):
             "subtask": s.info["subtask"],
             "obj": jnp.asarray(obj, jnp.int32),
             "failed": nxt.info["failed"],  # the step from t blew up
+            "disturbed": s.info["disturbed"] & (s.info["disturb_step"] == s.info["step"]),  # moved at t
             **{f"gt_{key}": v for key, v in gt.items() if key != "subtask"},
         }
         return nxt, es, rec
@@ -161,21 +171,13 @@ _ROTATION = (
 
 
 def _objects(env) -> list[ObjectInfo]:
-    """How the reasoning names each object of the scene ("red block", "blue bar")."""
-    return [ObjectInfo("bar" if b.length else "block", b.color) for b in env.scene_config.blocks]
+    """How the reasoning names each object of the scene ("red block", "blue bar", "red cup")."""
+    return [ObjectInfo(b.noun, b.color) for b in env.scene_config.blocks]
 
 
 def _goal_phrase(env, tvars: dict, k: int) -> str:
-    """Where subtask k's object must end up, in words ("on top of the red block")."""
-    task, objects = env.task, _objects(env)
-    objs = [int(o) for o in np.asarray(tvars["objs"])]
-    if task.name == "stack_blocks":
-        return f"on top of the {objects[objs[k]].label}"
-    if task.name.startswith("place_a2b"):
-        return f"to the {task.word} of the {objects[objs[1]].label}"
-    if task.name == "rotate_object":
-        return "back where it stands now"
-    return "at its goal"
+    """Where subtask k's object must end up, in words ("on top of the red block"): the task's."""
+    return env.task.goal_text(env, tvars, k)
 
 
 def _reasoning(env, tvars, k: int, texts: Sequence[str], instruction: str, gt: dict, obj: int, rng):
@@ -189,7 +191,9 @@ def _reasoning(env, tvars, k: int, texts: Sequence[str], instruction: str, gt: d
     temporal = " ".join(
         [
             pick(RECALL_TEMPLATES).format(instruction=instruction.strip().rstrip(".")),
-            pick(SCENE_TEMPLATES).format(objects=scene_list(objects)),
+            pick(SCENE_TEMPLATES).format(
+                objects=scene_list([ObjectInfo(t) for t in env.task.scene_objects(env, tvars)])
+            ),
             pick(DONE_NONE_TEMPLATES) if k == 0 else pick(DONE_TEMPLATES).format(last=texts[k - 1]),
             pick(_NEXT).format(next=texts[k], why=why),
         ]
@@ -254,7 +258,7 @@ def _integer_pixels(gt: dict) -> dict:
 def _build_episode(env, rec: dict, b: int, T: int, tvars: dict, ep_rng) -> Episode | None:
     """Episode b of a chunk's records ([B, steps, ...] numpy) cut to T frames; None if its GT is unusable."""
     sub = rec["subtask"][b, :T]
-    nsub = env.task.num_subtasks
+    nsub = env.num_subtasks_of(tvars)
     starts = [int(np.argmax(sub >= k)) if np.any(sub >= k) else None for k in range(nsub)]
     if any(s is None for s in starts) or starts[0] != 0 or any(a >= c for a, c in zip(starts, starts[1:])):
         return None
@@ -274,13 +278,14 @@ def _build_episode(env, rec: dict, b: int, T: int, tvars: dict, ep_rng) -> Episo
             env, tvars, k, texts, instruction, gt, int(rec["obj"][b, start]), ep_rng
         )
         subtasks.append(Subtask(start, end, texts[k], sketch, temporal=temporal, spatial=spatial))
+    moved = np.nonzero(rec["disturbed"][b, :T])[0] if "disturbed" in rec else ()
     return Episode(
         base_rgb=rec["base_rgb"][b, :T],
         wrist_rgb=rec["wrist_rgb"][b, :T],
         state=rec["state"][b, :T],
         action=rec["action"][b, :T],
         language_instruction=instruction,
-        annotation=Annotation(subtasks=tuple(subtasks)),
+        annotation=Annotation(subtasks=tuple(subtasks), scene_changes=tuple(int(t) for t in moved)),
     )
 
 
@@ -294,6 +299,7 @@ def iter_episodes(
     max_steps: int | None = None,
     progress: bool = True,
     stats: GenerationStats | None = None,
+    disturb: float = 0.0,
 ) -> Iterator[Episode]:
     """Generates lazily (chunk by chunk) what `generate_episodes` returns; fills `stats` on the way.
 
@@ -306,11 +312,13 @@ def iter_episodes(
         raise ValueError(
             f"need num_episodes >= 1, chunk >= 1, image_size >= 8; got {num_episodes}, {chunk}, {image_size}"
         )
+    if not 0.0 <= disturb <= 1.0:
+        raise ValueError(f"disturb (probability per episode) must be in [0, 1], got {disturb}")
     stats = stats if stats is not None else GenerationStats(task)
     stats.requested += num_episodes
     t_start = time.perf_counter()
-    env, _, reset, step = _rollout_fns(task, int(image_size))
-    max_steps = int(max_steps or env.task.max_steps)
+    env, _, reset, step = _rollout_fns(task, int(image_size), float(disturb))
+    max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
     bar = None
     if progress:
@@ -377,11 +385,13 @@ def generate_episodes(
     chunk: int = 16,
     max_steps: int | None = None,
     progress: bool = True,
+    disturb: float = 0.0,
 ) -> list[Episode]:
     """`num_episodes` expert rollouts of `task` as annotated `Episode`s, minus the dropped ones.
 
     Images are `image_size` square (ego = base_rgb, the sketch frame; wrist = wrist_rgb); `chunk` envs
-    run per compiled batch; `max_steps` defaults to the task's. Same arguments -> identical episodes.
+    run per compiled batch; `max_steps` defaults to the env's (`TabletopEnv.max_steps`); `disturb` is the
+    probability of a disturbance per episode. Same arguments -> identical episodes.
     """
     stats = GenerationStats(task)
     episodes = list(
@@ -394,6 +404,7 @@ def generate_episodes(
             max_steps=max_steps,
             progress=progress,
             stats=stats,
+            disturb=disturb,
         )
     )
     log.info(stats.summary())
@@ -417,6 +428,7 @@ def write_generated(
     overwrite: bool = False,
     progress: bool = True,
     name: str = "",
+    disturb: float = 0.0,
 ) -> tuple[dict, list[GenerationStats]]:
     """Generates every task's episodes into one dataset at `out`, streamed and written atomically.
 
@@ -441,6 +453,7 @@ def write_generated(
                 max_steps=max_steps,
                 progress=progress,
                 stats=st,
+                disturb=disturb,
             )
             log.info(st.summary())
 
@@ -543,6 +556,13 @@ def main(argv=None) -> int:
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the task's)")
+    p.add_argument(
+        "--disturb",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="probability per episode of a disturbance (an object moved mid-episode; a scene change)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -550,6 +570,8 @@ def main(argv=None) -> int:
     for t in a.task:
         if t not in mjx_envs.TASKS:
             p.error(f"unknown task {t!r}; available: {', '.join(sorted(mjx_envs.TASKS))}")
+    if not 0.0 <= a.disturb <= 1.0:
+        p.error(f"--disturb must be a probability in [0, 1], got {a.disturb}")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"{a.out} exists (pass --overwrite to replace it)")
     t0 = time.perf_counter()
@@ -563,6 +585,7 @@ def main(argv=None) -> int:
         max_steps=a.max_steps,
         overwrite=a.overwrite,
         progress=not a.no_progress,
+        disturb=a.disturb,
     )
     for st in stats:
         print(st.summary())

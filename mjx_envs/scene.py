@@ -1,4 +1,5 @@
-"""The tabletop scene as MJCF written in code: a table, a Cartesian gripper, coloured blocks, two cameras.
+"""The tabletop scene as MJCF written in code: a table, a Cartesian gripper, free objects (blocks, bars,
+cups), static fixtures (plates, trays), two cameras.
 
 World frame: origin at the centre of the table top (z = 0 is the table surface), x points away from
 the robot (forward in the ego view), y points to the left of the ego view, z up.
@@ -8,11 +9,15 @@ slide joints `x`, `y`, `z` and a hinge `yaw`, plus two slide fingers `finger_l` 
 value is the distance of the finger's inner face from the centre line. Position actuators track
 absolute targets; see `mjx_envs.env` for the action layout.
 
+Fixtures are mocap bodies `fix0..` (static, but placed per episode through `mjx.Data.mocap_pos`): a
+plate is one thin box, a tray is four box walls around a visual-only floor (objects inside rest on the
+table plane, so a tray adds no box-box floor contacts).
+
 Only MJX-supported primitive pairs are used (plane/box/sphere/capsule; no cylinders). Collisions are
 pruned with contype/conaffinity bits so that static geoms never pair with each other and fingers only
 touch objects:
 
-  static (table): contype 1, conaffinity 0
+  static (table, fixtures): contype 1, conaffinity 0
   object:         contype 2, conaffinity 1 | 2 | 4
   finger:         contype 4, conaffinity 0
   visual only:    contype 0, conaffinity 0
@@ -49,17 +54,25 @@ WRIST_CAMERA = "wrist"
 
 @dataclasses.dataclass(frozen=True)
 class BlockSpec:
-    """A free box: colour name, half-size (m); `length` (x half-size) makes it a bar, `marker` adds a
-    visual-only white cap at its +x end so that its heading (not just its axis) is visible."""
+    """A free box object: colour name, half-size (m); `length` (x half-size) makes it a bar, `height`
+    (z half-size) a taller object, `marker` adds a visual-only white cap at its +x end so that its heading
+    (not just its axis) is visible, `kind` names it in text ("cup"; default "bar" or "block") and a cup
+    gets a visual-only dark opening on its top face."""
 
     color: str
     half: float
     length: float | None = None
     marker: bool = False
+    height: float | None = None
+    kind: str | None = None
 
     @property
     def size(self) -> tuple[float, float, float]:
-        return (self.length or self.half, self.half, self.half)
+        return (self.length or self.half, self.half, self.height or self.half)
+
+    @property
+    def noun(self) -> str:
+        return self.kind or ("bar" if self.length else "block")
 
     @property
     def symmetry(self) -> float:
@@ -71,6 +84,54 @@ BARS = (
     BlockSpec("red", 0.016, length=0.034, marker=True),
     BlockSpec("blue", 0.016, length=0.034, marker=True),
 )
+
+# A cup: a box a little taller than wide (a closed box grasps and stacks reliably; MJX-JAX has no
+# cylinder-box contact), drawn with a dark opening on top.
+CUP_HALF, CUP_HEIGHT = 0.018, 0.026
+
+
+def cup(color: str) -> BlockSpec:
+    return BlockSpec(color, CUP_HALF, height=CUP_HEIGHT, kind="cup")
+
+
+@dataclasses.dataclass(frozen=True)
+class FixtureSpec:
+    """A static fixture placed per episode: `kind` "plate" (a thin box of half-sizes `half` = (x, y, z))
+    or "tray" (walls of half-height `half[2]` and thickness `wall` around an inner area of half-sizes
+    (x, y)); `noun` names it in text (a tray can be called a "bin")."""
+
+    kind: str
+    color: str
+    half: tuple[float, float, float]
+    wall: float = 0.006
+    noun: str | None = None
+
+    def __post_init__(self):
+        if self.kind not in ("plate", "tray"):
+            raise ValueError(f"fixture kind must be 'plate' or 'tray', got {self.kind!r}")
+
+    @property
+    def name(self) -> str:
+        return self.noun or self.kind
+
+    @property
+    def footprint(self) -> tuple[float, float]:
+        """Outer half-extent in x, y (m)."""
+        extra = self.wall if self.kind == "tray" else 0.0
+        return (self.half[0] + extra, self.half[1] + extra)
+
+    @property
+    def top(self) -> float:
+        """Height of the surface an object rests on (plate top; a tray's floor is the table)."""
+        return 2 * self.half[2] if self.kind == "plate" else 0.0
+
+
+PLATE_HALF = (0.038, 0.038, 0.004)
+
+
+def plate(color: str) -> FixtureSpec:
+    return FixtureSpec("plate", color, PLATE_HALF)
+
 
 # Default blocks: colour i has a fixed size, so the task picks sizes by picking colours.
 DEFAULT_BLOCKS = (
@@ -88,6 +149,7 @@ class SceneConfig:
     """Scene knobs. Physics defaults are tuned for MJX: implicitfast, few solver iterations, pruned pairs."""
 
     blocks: tuple[BlockSpec, ...] = DEFAULT_BLOCKS[:4]
+    fixtures: tuple[FixtureSpec, ...] = ()
     timestep: float = 0.005
     iterations: int = 5
     ls_iterations: int = 8
@@ -116,8 +178,40 @@ def _f(v) -> str:
     return " ".join(f"{float(a):.6g}" for a in np.atleast_1d(v))
 
 
+def _fixture_body(i: int, f: FixtureSpec) -> str:
+    """Mocap body `fix{i}` at the table origin (reset places it): geom `fix{i}` (plate, or tray floor)."""
+    hx, hy, hz = f.half
+    static = 'contype="1" conaffinity="0"'
+    visual = 'contype="0" conaffinity="0"'
+    if f.kind == "plate":
+        geoms = [
+            f'<geom name="fix{i}" type="box" size="{_f(f.half)}" pos="0 0 {hz:g}" material="mat_{f.color}"'
+            f" {static}/>"
+        ]
+    else:
+        t = f.wall
+        geoms = [
+            f'<geom name="fix{i}" type="box" size="{_f((hx + t, hy + t, 0.001))}" pos="0 0 0.001"'
+            f' material="mat_{f.color}" {visual}/>'
+        ]
+        walls = (
+            ((hx + t / 2), 0, t / 2, hy + t),
+            (-(hx + t / 2), 0, t / 2, hy + t),
+            (0, hy + t / 2, hx + t, t / 2),
+            (0, -(hy + t / 2), hx + t, t / 2),
+        )
+        for j, (x, y, sx, sy) in enumerate(walls):
+            geoms.append(
+                f'<geom name="fix{i}_wall{j}" type="box" size="{_f((sx, sy, hz))}"'
+                f' pos="{_f((x, y, hz))}" material="mat_{f.color}" {static}/>'
+            )
+    body = "\n".join(f"      {g}" for g in geoms)
+    return f'    <body name="fix{i}" mocap="true" pos="0 {0.3 + 0.2 * i:g} 0">\n{body}\n    </body>'
+
+
 def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
-    """MJCF text of the scene; objects are bodies `obj0..` with one box geom `obj{i}` and a free joint."""
+    """MJCF text of the scene; objects are bodies `obj0..` with one box geom `obj{i}` and a free joint,
+    fixtures are mocap bodies `fix0..` (see `_fixture_body`)."""
     mats = "\n".join(f'    <material name="mat_{n}" rgba="{_f(c)}"/>' for n, c in COLORS.items())
     fh = FINGER_HALF
     blocks = []
@@ -134,6 +228,13 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
                 f' pos="{_f((b.size[0] - 0.006, 0, 0))}" material="mat_white" contype="0" conaffinity="0"'
                 f' mass="0.001"/>\n'
                 if b.marker
+                else ""
+            )
+            + (
+                f'      <geom name="obj{i}_opening" type="box"'
+                f' size="{_f((0.75 * b.size[0], 0.75 * b.size[1], 0.0008))}" pos="0 0 {b.size[2]:g}"'
+                f' material="mat_dark" contype="0" conaffinity="0" mass="0.001"/>\n'
+                if b.kind == "cup"
                 else ""
             )
             + "    </body>"
@@ -171,6 +272,8 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
     <material name="mat_white" rgba="0.95 0.95 0.95 1"/>
     <material name="mat_gripper" rgba="0.25 0.25 0.28 1"/>
     <material name="mat_floor" rgba="0.30 0.32 0.35 1"/>
+    <material name="mat_dark" rgba="0.12 0.10 0.09 1"/>
+    <material name="mat_wood" rgba="0.45 0.30 0.18 1"/>
   </asset>
   <worldbody>
     <light name="top" pos="0 0 1.5" dir="0 0 -1" directional="true" diffuse="0.7 0.7 0.7"/>
@@ -191,6 +294,7 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
 {chr(10).join(fingers)}
     </body>
 {chr(10).join(blocks)}
+{chr(10).join(_fixture_body(i, f) for i, f in enumerate(cfg.fixtures))}
   </worldbody>
   <actuator>
     <position name="x" joint="x" kp="1500" kv="150" ctrlrange="{lo[0]} {hi[0]}" forcerange="-60 60"/>

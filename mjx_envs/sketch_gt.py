@@ -33,7 +33,7 @@ def gt_arrays(env, state) -> dict[str, jax.Array]:
     """Per-env ground truth: subtask int32[], bbox f32[4], point f32[2], star f32[2], arrow f32[4],
     rotation int32[] (+1 ccw, -1 cw, 0 none) and visible bool[] (all projected points in front)."""
     task, d = env.task, state.data
-    k = jnp.minimum(state.info["subtask"], task.num_subtasks - 1)
+    k = env.current_subtask(state.info)
     obj, goal, _ = task.goal(env, d, state.info["task"], k)
     camera = ego_camera(env, d)
     centre = env.obj_pos(d)[obj]

@@ -17,13 +17,10 @@ tests write exports; training only reads them (restoring onto any `shardings`).
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import math
 import os
-import shutil
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -32,6 +29,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from sketcher_jax.atomic import atomic_directory
 from sketcher_jax.models.config import ModelConfig
 
 FORMAT = "sketcher-jax-export"
@@ -143,27 +141,6 @@ def save_export(
         (tmp / CONFIG_FILE).write_text(json.dumps(model_config.to_dict(), indent=1, sort_keys=True))
         (tmp / METADATA_FILE).write_text(meta_text)
     return path
-
-
-@contextlib.contextmanager
-def atomic_directory(path: Path):
-    """Yields a hidden temporary sibling of `path` to fill; on success it replaces `path` (an existing
-    one is swapped out and deleted), on any error it is removed, so `path` is never half-written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
-        tmp.mkdir()
-        yield tmp
-        if path.exists():
-            old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _read_json(path: Path, what: str) -> Any:

@@ -55,14 +55,14 @@ class ClosedLoopEval:
                 self.policy,
                 self.num_envs,
                 self.seed,
-                self.max_steps or env.task.max_steps,
+                self.max_steps or env.max_steps,
                 chunk=min(self.num_envs, 32),
                 progress=False,
             )
             n = m["num_envs"]
             row = {
                 "success_rate": m["success_rate"],
-                "subtask_completion": float(np.mean(m["subtask_completion"])),
+                "subtask_completion": m["subtask_completion_mean"],
                 "reasoning_calls_per_episode": m["reasoning_calls_per_episode"],
                 "parse_failures_per_episode": m["parse_failures"] / n,
                 "fallbacks_per_episode": m["fallbacks"] / n,

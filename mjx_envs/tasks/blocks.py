@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from mjx_envs.env import GRID_DY
-from mjx_envs.tasks.base import Task, color_of, on_table, on_top, wrap_quarter
+from mjx_envs.tasks.base import Task, color_of, label, on_table, on_top, wrap_quarter
 
 PLACE_MARGIN = 0.004  # release height above the resting pose (m)
 
@@ -45,6 +45,9 @@ class StackBlocks(Task):
     def subtask_texts(self, env, tvars):
         c = [color_of(env, i) for i in tvars["objs"]]
         return [f"place the {c[1]} block on the {c[0]} block", f"place the {c[2]} block on the {c[1]} block"]
+
+    def goal_text(self, env, tvars, k):
+        return f"on top of the {label(env, tvars['objs'][k])}"
 
 
 class PlaceA2B(Task):
@@ -94,3 +97,6 @@ class PlaceA2B(Task):
     def subtask_texts(self, env, tvars):
         a, b = (color_of(env, i) for i in tvars["objs"])
         return [f"place the {a} block to the {self.word} of the {b} block"]
+
+    def goal_text(self, env, tvars, k):
+        return f"to the {self.word} of the {label(env, tvars['objs'][1])}"

@@ -75,3 +75,6 @@ class RotateObject(Task):
     def subtask_texts(self, env, tvars):
         c, way = self._words(env, tvars)
         return [f"rotate the {c} bar 90 degrees {way}"]
+
+    def goal_text(self, env, tvars, k):
+        return "back where it stands now"

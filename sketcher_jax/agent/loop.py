@@ -34,8 +34,9 @@ log = logging.getLogger(__name__)
 
 ABLATIONS = ("no_sketch", "task_level")
 
-# on_sketch(env_index, observation, proposed_sketch) -> the sketch to render and act on (None keeps it).
-SketchCallback = Callable[[int, Mapping[str, Any], Sketch], "Sketch | None"]
+# on_sketch(env_index, observation, proposed_sketch) -> the sketch to render and act on (None keeps it),
+# or a (sketch, subtask) pair that also replaces the proposed subtask text (subtask None keeps it).
+SketchCallback = Callable[[int, Mapping[str, Any], Sketch], "Sketch | tuple[Sketch, str | None] | None"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,18 +146,40 @@ class SketchAgent:
         """Next env action f32[B, action_dim] for ego images u8[B, H, W, 3], wrist images and proprio
         f32[B, P]. `extras[i]` is passed to `on_sketch` with env i's observation (e.g. 'gt_sketch'
         for the oracle corrector)."""
-        if len(base) != len(self.memory):
-            raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
-        base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
-        need = np.array([m.queue is None or len(m.queue) == 0 for m in self.memory])
-        for m in self.memory:
-            m.streak = 0
-        while need.any():
-            need &= ~self._decide(base, wrist, state, need, extras)
+        base, wrist, state = self._fill(base, wrist, state, extras, fresh=False)
         out = np.stack([m.queue[0] for m in self.memory])
         for m in self.memory:
             m.queue = m.queue[1:]
         return out
+
+    def act_chunk(
+        self,
+        base: np.ndarray,
+        wrist: np.ndarray,
+        state: np.ndarray,
+        extras: Sequence[Mapping[str, Any]] | None = None,
+    ) -> np.ndarray:
+        """A fresh decision for every env (reasoning first where the gate says so), returning the whole
+        chunk f32[B, n, action_dim] (n = `replan_every` or the horizon) for clients that execute
+        chunks themselves (the openpi protocol). Actions left over from `act` are dropped; the queues
+        are empty afterwards."""
+        self._fill(base, wrist, state, extras, fresh=True)
+        out = np.stack([m.queue for m in self.memory])
+        for m in self.memory:
+            m.queue = m.queue[:0]
+        return out
+
+    def _fill(self, base, wrist, state, extras, *, fresh: bool):
+        """Decides (batched) until every env has queued actions; `fresh` drops the queues first."""
+        if len(base) != len(self.memory):
+            raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
+        base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
+        need = np.array([fresh or m.queue is None or len(m.queue) == 0 for m in self.memory])
+        for m in self.memory:
+            m.streak = 0
+        while need.any():
+            need &= ~self._decide(base, wrist, state, need, extras)
+        return base, wrist, state
 
     def _batch(self, base, wrist, state):
         p, H, W = self.policy, base.shape[1], base.shape[2]
@@ -239,20 +262,21 @@ class SketchAgent:
                 m.streak = cfg.max_reasoning_per_step
                 continue
             r, sketch = results[i]
-            sketch = self._human(i, sketch, base[i], wrist[i], state[i], extras, W, H)
-            if r.subtask != m.subtask:
+            sketch, subtask = self._human(i, sketch, r.subtask, base[i], wrist[i], state[i], extras, W, H)
+            if subtask != m.subtask:
                 if m.subtask is not None:
                     m.history.append(m.subtask)
-                m.subtask = r.subtask
-            m.reasoning = dataclasses.replace(r, sketch=sketch).to_text()
+                m.subtask = subtask
+            m.reasoning = dataclasses.replace(r, sketch=sketch, subtask=subtask).to_text()
             if cfg.ablate == "task_level" and m.sketch is not None:
                 continue  # one sketch for the whole task
             m.sketch, m.reference = sketch, base[i].copy()
 
-    def _human(self, i, sketch, base, wrist, state, extras, W, H) -> Sketch:
-        """Runs `on_sketch` for env i: the sketch to use (the proposal if the callback's is invalid)."""
+    def _human(self, i, sketch, subtask, base, wrist, state, extras, W, H) -> tuple[Sketch, str]:
+        """Runs `on_sketch` for env i: the (sketch, subtask) to use (the proposal where the callback's
+        answer is invalid). observation['proposed_subtask'] is the subtask the model proposed."""
         if self.on_sketch is None:
-            return sketch
+            return sketch, subtask
         m = self.memory[i]
         obs = {
             "base_rgb": base,
@@ -260,16 +284,22 @@ class SketchAgent:
             "state": state,
             "instruction": m.instruction,
             "subtask": m.subtask,
+            "proposed_subtask": subtask,
             **(dict(extras[i]) if extras is not None else {}),
         }
         new = self.on_sketch(i, obs, sketch)
-        if new is None or new == sketch:
-            return sketch
-        try:
-            new = validate(new, W, H, spec=self.policy.sketch_spec, clip=self.config.clip_sketch)
-        except (SketchError, TypeError) as e:
-            log.warning("env %d: on_sketch returned an unusable sketch (%s); keeping the proposal", i, e)
-            self.counts["hitl_rejected"][i] += 1
-            return sketch
-        self.counts["hitl_corrections"][i] += 1
-        return new
+        new_subtask = None
+        if isinstance(new, tuple):
+            new, new_subtask = new
+        text = " ".join(str(new_subtask).split()) if new_subtask is not None else ""  # one line
+        edited = bool(text) and text != subtask
+        subtask = text if edited else subtask
+        if new is not None and new != sketch:
+            try:
+                sketch = validate(new, W, H, spec=self.policy.sketch_spec, clip=self.config.clip_sketch)
+                edited = True
+            except (SketchError, TypeError) as e:
+                log.warning("env %d: on_sketch returned an unusable sketch (%s); keeping the proposal", i, e)
+                self.counts["hitl_rejected"][i] += 1
+        self.counts["hitl_corrections"][i] += edited
+        return sketch, subtask

@@ -43,8 +43,6 @@ import argparse
 import hashlib
 import json
 import os
-import shutil
-import uuid
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -52,6 +50,7 @@ from typing import Any
 import grain
 import numpy as np
 
+from sketcher_jax.atomic import atomic_directory
 from sketcher_jax.data.annotate import region_name
 from sketcher_jax.data.episodes import DatasetError, Episode, EpisodeReader
 from sketcher_jax.data.llava import TextSample, llava_samples
@@ -245,12 +244,9 @@ def build_corpus(
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"corpus already exists at {path} (pass overwrite=True to replace it)")
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.tmp-{uuid.uuid4().hex[:8]}")
-    os.makedirs(tmp)
     counts: dict[str, int] = {}
-    try:
+    with atomic_directory(Path(path)) as tmp_dir:
+        tmp = str(tmp_dir)
         identity = tfds.core.dataset_info.DatasetIdentity(
             name=name, version=CORPUS_VERSION, data_dir=tmp, module_name=""
         )
@@ -295,16 +291,6 @@ def build_corpus(
         counts = dict(sorted(counts.items()))
         counts["total"] = sum(counts.values())
         _write_json(os.path.join(tmp, "corpus_counts.json"), counts)
-        if os.path.exists(path):
-            trash = f"{tmp}.old"
-            os.rename(path, trash)
-            os.rename(tmp, path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return counts
 
 

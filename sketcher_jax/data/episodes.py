@@ -27,14 +27,16 @@ import dataclasses
 import io
 import json
 import os
-import shutil
 import threading
 import uuid
 import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sketcher_jax.atomic import atomic_directory
 
 FORMAT = "sketcher-episodes"
 VERSION = 1
@@ -353,11 +355,8 @@ def write_dataset(
         raise FileExistsError(f"dataset already exists at {path} (pass overwrite=True to replace it)")
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.tmp-{uuid.uuid4().hex[:8]}")
-    os.makedirs(tmp)
-    try:
+    with atomic_directory(Path(path)) as tmp_dir:
+        tmp = str(tmp_dir)
         features = None
         index: list[dict[str, Any]] = []
         acc = StatsAccumulator() if norm_stats else None
@@ -415,16 +414,6 @@ def write_dataset(
             info["norm_stats"] = stats.to_dict()
             _write_json(os.path.join(tmp, NORM_STATS_FILE), stats.to_dict())
         _write_json(os.path.join(tmp, INFO_FILE), info)
-        if os.path.exists(path):
-            trash = f"{tmp}.old"
-            os.rename(path, trash)
-            os.rename(tmp, path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return info
 
 

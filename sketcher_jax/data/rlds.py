@@ -46,13 +46,13 @@ import argparse
 import dataclasses
 import json
 import os
-import shutil
-import uuid
 from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sketcher_jax.atomic import atomic_directory
 from sketcher_jax.data.episodes import Annotation, DatasetError, Episode, write_dataset
 
 STEPS = "steps"
@@ -445,11 +445,8 @@ def write_rlds(
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
         raise FileExistsError(f"dataset already exists at {path} (pass overwrite=True to replace it)")
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(path)}.tmp-{uuid.uuid4().hex[:8]}")
-    os.makedirs(tmp)
-    try:
+    with atomic_directory(Path(path)) as tmp_dir:
+        tmp = str(tmp_dir)
         writer, features, n = None, None, 0
         for i, ep in enumerate(episodes):
             if not isinstance(ep, Episode):
@@ -478,16 +475,6 @@ def write_rlds(
         if writer is None:
             raise DatasetError("no episodes to write")
         writer.close_all()
-        if os.path.exists(path):
-            trash = f"{tmp}.old"
-            os.rename(path, trash)
-            os.rename(tmp, path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return n
 
 

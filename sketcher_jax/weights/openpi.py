@@ -18,6 +18,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from sketcher_jax import checkpoints
+from sketcher_jax.atomic import atomic_directory
 from sketcher_jax.models.config import ModelConfig
 from sketcher_jax.weights import mapping
 from sketcher_jax.weights.mapping import ImportReport, WeightsError
@@ -84,7 +85,7 @@ def write_openpi_params(out: str | os.PathLike, tree: Mapping, *, overwrite: boo
     out = Path(out).absolute()
     if out.exists() and not overwrite:
         raise WeightsError(f"{out} already exists (pass --overwrite to replace it)")
-    with checkpoints.atomic_directory(out) as tmp:
+    with atomic_directory(out) as tmp:
         with ocp.PyTreeCheckpointer() as ckptr:
             ckptr.save(tmp / "params", {"params": dict(tree)})
     return out / "params"

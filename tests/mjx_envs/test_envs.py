@@ -19,12 +19,13 @@ from mjx_envs.evaluate import batched_expert_fns, wilson_interval
 
 B = 4
 TASK_NAMES = ("stack_blocks", "place_a2b_left", "place_a2b_right", "rotate_object")
+NEW_TASKS = ("place_cups_on_plates", "pick_place_referring", "tidy_table")  # tests/mjx_envs/test_tasks.py
 
 
 def test_make_unknown_task_lists_tasks():
-    with pytest.raises(ValueError, match="stack_blocks"):
+    with pytest.raises(ValueError, match="unknown task 'no_such_task'.*tidy_table"):
         mjx_envs.make("no_such_task")
-    assert set(TASK_NAMES) <= set(mjx_envs.TASKS)
+    assert set(TASK_NAMES + NEW_TASKS) <= set(mjx_envs.TASKS)
 
 
 def test_scene_cameras_materials_and_pruned_pairs():
@@ -60,11 +61,13 @@ def _compiled(name):
 
 # One test per task holds everything that needs that task's compiled functions, so that pytest-xdist
 # never compiles a task twice; stack_blocks also carries the reset/step API and blow-up checks.
-@pytest.mark.parametrize("name", TASK_NAMES)
+@pytest.mark.parametrize("name", TASK_NAMES + NEW_TASKS)
 def test_expert_rollout_success_and_gt_sketches(name):
     env, reset, step = _compiled(name)
     if name == "stack_blocks":
         _check_reset_determinism_shapes_and_blowup_detection(env, reset, step)
+    if name in NEW_TASKS:
+        _check_reset_shapes(env, reset)
     gt_fn = jax.jit(jax.vmap(lambda s: sketch_gt.gt_arrays(env, s)))
     state, es = reset(jax.random.split(jax.random.PRNGKey(7), B))
     gts = [gt_fn(state)]
@@ -94,6 +97,19 @@ def test_expert_rollout_success_and_gt_sketches(name):
             assert 3 < x2 - x1 < W / 3 and 3 < y2 - y1 < H / 3
             assert sk.arrows[0][:2] == sk.points[0] and sk.arrows[0][2:] == sk.star_points[0]
             assert sk.counts()["rotation"] == int(env.task.rotates)
+
+
+def _check_reset_shapes(env, reset):
+    st, es = reset(jax.random.split(jax.random.PRNGKey(0), B))
+    assert st.obs["state"].shape == (B, PROPRIO_DIM) and st.obs["objects"].shape == (B, env.num_objects, 7)
+    assert st.info["subtask_done"].shape == (B, env.task.num_subtasks) and st.reward.shape == (B,)
+    assert st.info["task"]["objs"].shape == (B, env.task.num_roles)
+    np.testing.assert_array_equal(np.asarray(st.info["disturb_step"]), -1)  # off by default
+    assert not np.any(np.asarray(st.info["disturbed"]))
+    fix = np.asarray(jax.vmap(env.fix_pos)(st.data))
+    assert fix.shape == (B, env.num_fixtures, 3) and not np.allclose(fix[0], fix[1])
+    objs = np.asarray(st.obs["objects"][:, :, :3])
+    np.testing.assert_allclose(objs[..., 2], np.broadcast_to(env.obj_half, objs[..., 2].shape), atol=2e-3)
 
 
 def _check_reset_determinism_shapes_and_blowup_detection(env, reset, step):

@@ -174,3 +174,56 @@ def test_rotation_reasoning_explains_the_turn():
     temporal, spatial = generate._reasoning(env, tvars, 0, texts, "turn it", gt, 1, np.random.default_rng(0))
     assert "blue bar" in spatial and "clockwise" in spatial and "counter" not in spatial
     assert texts[0] in temporal and "turn it" in temporal
+
+
+def test_new_task_with_disturbances_marks_scene_changes():
+    """place_cups_on_plates with a disturbance in every episode: kept (the expert replanned and succeeded),
+    the disturbance step is the annotation's scene change and a reasoning step, texts name cups and plates."""
+    task = "place_cups_on_plates"
+    eps = generate.generate_episodes(task, N, **KW, disturb=1.0)
+    assert len(eps) == N
+    env = generate._rollout_fns(task, SIZE, 1.0)[0]
+    lo, hi = env.config.disturb_window
+    for ep in eps:
+        ann = ep.annotation
+        ann.check(ep.num_steps)
+        assert len(ann.subtasks) == 2 and len(ann.scene_changes) == 1
+        (d,) = ann.scene_changes
+        assert lo <= d <= hi and d in ann.reasoning_steps()
+        for s in ann.subtasks:
+            assert " cup on the " in s.text and s.text.endswith(" plate")
+            assert "the plate nearest to it" in s.spatial
+            validate(parse(s.sketch), SIZE, SIZE)
+    with pytest.raises(ValueError, match="disturb"):
+        next(generate.iter_episodes(task, 1, seed=0, image_size=SIZE, disturb=2.0, progress=False))
+
+
+def test_episode_with_fewer_active_subtasks():
+    """tidy_table with 3 of its 5 objects (host side only): 6 subtasks, pick / place texts, the tray in
+    the scene description, the parked objects not."""
+    env = mjx_envs.make("tidy_table", image_width=SIZE, image_height=SIZE)
+    T = 14
+    sub = np.array([0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 10, 10])
+    rec = {
+        "base_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
+        "wrist_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
+        "state": np.zeros((1, T, PROPRIO_DIM), np.float32),
+        "action": np.zeros((1, T, ACTION_DIM), np.float32),
+        "subtask": sub[None],
+        "obj": np.full((1, T), 2),
+        "gt_bbox": np.tile([4.2, 5.5, 9.7, 12.1], (1, T, 1)),
+        "gt_point": np.tile([7.0, 8.4], (1, T, 1)),
+        "gt_star": np.tile([20.6, 3.0], (1, T, 1)),
+        "gt_arrow": np.tile([7.0, 8.4, 20.6, 3.0], (1, T, 1)),
+        "gt_rotation": np.zeros((1, T), np.int32),
+        "gt_visible": np.ones((1, T), bool),
+        "disturbed": np.zeros((1, T), bool),
+    }
+    tvars = {"objs": np.array([2, 0, 3, 1, 4]), "perm": np.array([2, 0, 3, 1, 4]), "num": np.array(3)}
+    ep = generate._build_episode(env, rec, 0, T, tvars, np.random.default_rng(0))
+    subs = ep.annotation.subtasks
+    assert [(s.start, s.end) for s in subs] == [(0, 2), (2, 4), (4, 6), (6, 8), (8, 10), (10, T)]
+    assert [s.text for s in subs[:2]] == ["pick up the blue cup", "put the blue cup in the tray"]
+    assert "lifted off the table" in subs[0].spatial and "inside the tray" in subs[1].spatial
+    assert "tray" in subs[0].temporal and "purple cup" not in subs[0].temporal
+    assert ep.annotation.scene_changes == ()

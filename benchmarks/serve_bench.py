@@ -1,0 +1,248 @@
+"""Robustness and load of the policy server (`python -m sketcher_jax.serve`) on loopback.
+
+    python benchmarks/serve_bench.py [--policy DIR] [--clients 8] [--requests 200] [--max-reasoning-tokens 16]
+
+Starts the server as a subprocess (the tiny model with random weights unless --policy is given), then
+  1. robustness: sends malformed msgpack, a text frame, a non-map, missing keys, wrong shapes / dtypes /
+     state sizes, a truncated array buffer, an object dtype and an oversized frame; each must get an
+     error reply *and* the same connection must then serve a valid request; a frame over the hard limit
+     must close only its connection (code 1009) and the server must still accept new ones;
+  2. load: `--clients` concurrent connections (threads) x `--requests` requests each with 64 px
+     observations; counts failures and prints p50 / p90 / p99 / max latency and requests/s, and the
+     server's own infer / queue times.
+Exits non-zero if any robustness case or any load request fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import queue
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sketcher_jax.serve import pack, unpack  # noqa: E402
+
+S, STATE = 64, 13
+LIMIT_MB = 1
+
+
+def make_tiny_export(path: Path) -> Path:
+    import jax
+
+    from sketcher_jax import checkpoints
+    from sketcher_jax.models import SketcherModel, get_model_config
+    from sketcher_jax.text import Tokenizer
+
+    model = SketcherModel(get_model_config("tiny"))
+    checkpoints.save_export(path, model.init(jax.random.key(0)), model.config)
+    (path / "assets").mkdir(exist_ok=True)
+    (path / "assets" / "tokenizer.model").write_bytes(Tokenizer().serialized_model)
+    (path / "assets" / "config.json").write_text(json.dumps({"data": {"max_len": 448}}))
+    return path
+
+
+def start_server(args: list[str], timeout: float = 600) -> tuple[subprocess.Popen, int]:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.setdefault("JAX_PLATFORMS", "cpu")
+    cmd = [sys.executable, "-m", "sketcher_jax.serve", *args, "--port", "0", "--log-level", "ERROR"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    t_end = time.time() + timeout
+    while time.time() < t_end:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            if proc.poll() is not None:
+                break
+            continue
+        if m := re.search(r"listening on ws://[^:]+:(\d+)", line):
+            return proc, int(m.group(1))
+        print("server:", line.rstrip())
+    proc.kill()
+    raise SystemExit("the server did not start")
+
+
+def observation(rng: np.random.Generator) -> dict:
+    return {
+        "observation/image": rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
+        "observation/wrist_image": rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
+        "observation/state": rng.normal(size=STATE).astype(np.float32),
+        "prompt": "stack the red block on the blue block",
+    }
+
+
+def robustness(port: int) -> bool:
+    rng = np.random.default_rng(0)
+    good = observation(rng)
+
+    def change(**kw):
+        return pack(
+            {
+                **{k: v for k, v in good.items() if k not in kw},
+                **{k: v for k, v in kw.items() if v is not None},
+            }
+        )
+
+    img = "observation/image"
+    cases = [
+        ("malformed msgpack", b"\xc1\xc1\xc1"),
+        ("truncated msgpack", pack(good)[:-100]),
+        ("text frame", "hello"),
+        ("not a map", pack([1, 2, 3])),
+        ("missing image key", change(**{img: None})),
+        ("missing prompt", change(prompt=None)),
+        ("image with 4 channels", change(**{img: np.zeros((S, S, 4), np.uint8)})),
+        ("image 2-D", change(**{img: np.zeros((S, S), np.uint8)})),
+        ("image int64", change(**{img: np.zeros((S, S, 3), np.int64)})),
+        ("state 40 dims", change(**{"observation/state": np.zeros(40, np.float32)})),
+        ("state NaN", change(**{"observation/state": np.full(STATE, np.nan, np.float32)})),
+        (
+            "buffer/shape mismatch",
+            msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 5, b"dtype": "<f4", b"shape": [2]}),
+        ),
+        (
+            "object dtype",
+            msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}),
+        ),
+        ("oversized frame (2 MiB > 1 MiB)", b"\0" * (2 << 20)),
+    ]
+    ok_all = True
+    print(f"\n{'case':34s} {'error reply':60s} then serves")
+    with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
+        ws.recv()
+        for name, frame in cases:
+            ws.send(frame)
+            reply = ws.recv(timeout=120)
+            is_error = isinstance(reply, str) and reply.startswith("error: ")
+            ws.send(pack(good))
+            after = ws.recv(timeout=120)
+            serves = not isinstance(after, str) and unpack(after)["actions"].shape[0] > 0
+            ok_all &= is_error and serves
+            text = reply if isinstance(reply, str) else "<binary reply!>"
+            print(f"{name:34s} {text[:60]!s:60s} {'yes' if serves else 'NO'}")
+    # Over the hard limit: the library closes that connection (1009); the server keeps accepting.
+    with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
+        ws.recv()
+        ws.send(b"\0" * (65 << 20))
+        try:
+            ws.recv(timeout=60)
+            code = None
+        except ConnectionClosed as e:
+            code = e.rcvd.code if e.rcvd else None
+    with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
+        ws.recv()
+        ws.send(pack(good))
+        serves = not isinstance(ws.recv(timeout=120), str)
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
+        health = json.loads(r.read())
+    ok_all &= code == 1009 and serves and health["status"] == "ok"
+    closed = f"connection closed, code {code}"
+    print(f"{'frame over the hard limit (65 MiB)':34s} {closed:60s} {'yes' if serves else 'NO'}")
+    print(f"health: {health}")
+    return ok_all
+
+
+def load(port: int, clients: int, requests: int) -> dict:
+    latencies: list[list[float]] = [[] for _ in range(clients)]
+    infer, queue_ms, failures, modes = [], [], [], []
+    barrier = threading.Barrier(clients + 1)
+
+    def client(k: int):
+        rng = np.random.default_rng(100 + k)
+        frames = [pack(observation(rng)) for _ in range(8)]
+        try:
+            with connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None) as ws:
+                ws.recv()
+                barrier.wait()
+                for i in range(requests):
+                    t = time.perf_counter()
+                    ws.send(frames[i % len(frames)])
+                    reply = ws.recv(timeout=600)
+                    latencies[k].append(time.perf_counter() - t)
+                    if isinstance(reply, str):
+                        failures.append(reply[:200])
+                        continue
+                    out = unpack(reply)
+                    if out["actions"].ndim != 2 or not np.isfinite(out["actions"]).all():
+                        failures.append("bad actions")
+                    infer.append(out["server_timing"]["infer_ms"])
+                    modes.append(out["mode"])
+                    queue_ms.append(out["server_timing"]["queue_ms"])
+        except Exception as e:  # a dropped connection counts as a failure of every request it had left
+            failures.extend([f"{type(e).__name__}: {e}"] * (requests - len(latencies[k])))
+            if barrier.n_waiting:
+                barrier.abort()
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(clients)]
+    for t in threads:
+        t.start()
+    barrier.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    lat = np.array([x for per in latencies for x in per]) * 1e3
+    return {
+        "clients": clients,
+        "requests": int(lat.size),
+        "failures": len(failures),
+        "first_failures": failures[:3],
+        "wall_s": wall,
+        "requests_per_s": lat.size / wall,
+        "latency_ms": {q: float(np.percentile(lat, p)) for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
+        | {"max": float(lat.max())},
+        "modes": {m: modes.count(m) for m in sorted(set(modes))},
+        "server_infer_ms_p50": statistics.median(infer) if infer else None,
+        "server_queue_ms_p50": statistics.median(queue_ms) if queue_ms else None,
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", help="export dir (default: a tiny model with random weights)")
+    p.add_argument("--clients", type=int, default=8)
+    p.add_argument("--requests", type=int, default=200)
+    p.add_argument("--max-reasoning-tokens", type=int, default=16)
+    p.add_argument("--skip-robustness", action="store_true")
+    args = p.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = args.policy or str(make_tiny_export(Path(tmp) / "export"))
+        server_args = ["--policy", policy, "--max-frame-mb", str(LIMIT_MB), "--action-dim", "5"]
+        server_args += ["--max-reasoning-tokens", str(args.max_reasoning_tokens)]
+        t = time.perf_counter()
+        proc, port = start_server(server_args)
+        cpu = platform.processor() or platform.machine()
+        print(f"server up in {time.perf_counter() - t:.1f} s on port {port} ({cpu}, {os.cpu_count()} cores)")
+        try:
+            ok = True if args.skip_robustness else robustness(port)
+            print(f"\nrobustness: {'PASS' if ok else 'FAIL'}")
+            result = load(port, args.clients, args.requests)
+            print("\nload:", json.dumps(result, indent=1))
+            ok &= result["failures"] == 0 and proc.poll() is None
+        finally:
+            proc.terminate()
+            proc.wait(30)
+    print(f"\n{'PASS' if ok else 'FAIL'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,481 @@
+"""An openpi-compatible websocket policy server around `SketchAgent`.
+
+Protocol (what `openpi_client.WebsocketClientPolicy` expects):
+  * on connect the server sends one binary msgpack frame: the metadata map (`PolicyServer.metadata`);
+  * each binary frame from the client is one observation map; the server answers with one binary frame
+    holding the action chunk and our extras:
+        actions   f32[n, action_dim]  the whole chunk (n = AgentConfig.replan_every or the horizon)
+        mode      "reasoning" when this request reasoned (and then acted), else "action"
+        subtask   the current subtask (None before the first reasoning)
+        sketch    the current Visual Sketch as canonical JSON (None before the first reasoning)
+        reasoning the last accepted reasoning text ("" before the first)
+        history   finished subtasks, oldest first
+        episode_step  requests served in this episode (0-based)
+        counts    what this request's decision did: reasoning_calls, parse_failures, retries, fallbacks,
+                  forced_actions, hitl_corrections
+        server_timing {"infer_ms", "queue_ms", "prev_total_ms" (the previous request, send included)}
+  * a request that cannot be served gets a *text* frame "error: ..." naming the problem; the connection
+    and the server stay up (openpi_client raises RuntimeError with that text).
+
+Sessions: each connection is one environment with its own agent memory (subtask, sketch, history). A
+new episode starts on connect, when the prompt changes, and when the request's reset key is true.
+Inference runs on one worker thread (the jitted calls are compiled once, for batch size 1), so
+concurrent clients are served one request at a time while the event loop keeps accepting frames.
+
+HTTP: GET /healthz answers 200 with a JSON status; with an editor, /editor serves the sketch editor page
+(`sketcher_jax.editor`) and /editor/ws its websocket. With an API key, policy connections need the header
+`Authorization: Api-Key <key>` and editor requests `?api_key=<key>`; others get 401. /healthz stays open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import hmac
+import http
+import itertools
+import json
+import logging
+import threading
+import time
+import traceback
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+import jax
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.datastructures import Headers
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from sketcher_jax.agent import AgentConfig, Policy, SketchAgent
+from sketcher_jax.serve.protocol import (
+    ObservationMap,
+    ProtocolError,
+    image,
+    lookup,
+    pack,
+    unpack,
+    vector,
+)
+
+log = logging.getLogger(__name__)
+
+MAX_IMAGE_SIDE = 4096
+# Agent counters reported per request (what this request's decision did).
+REQUEST_COUNTERS = (
+    "reasoning_calls",
+    "parse_failures",
+    "retries",
+    "fallbacks",
+    "forced_actions",
+    "hitl_corrections",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class ServerConfig:
+    """Server knobs.
+
+    Attributes:
+      host, port: where to listen (port 0 picks a free one; `PolicyServer.port` tells which).
+      api_key: when set, connections must authenticate (module docstring).
+      obs_map: where the inputs sit in a request (`protocol.ObservationMap`; LIBERO-style keys).
+      max_frame_bytes: larger request frames get an error reply (the connection stays up).
+      hard_frame_bytes: larger frames make the websocket library close the connection (code 1009).
+      default_prompt: instruction used when a request has no prompt (None: the prompt is required).
+      action_dim: env action dims returned (None: the norm stats' action dims, else the model's).
+      agent: the agent's inference knobs.
+      seed: sampling seed; session k uses fold_in(key(seed), k).
+      warmup: compile the model calls before listening.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    api_key: str | None = None
+    obs_map: ObservationMap = ObservationMap()
+    max_frame_bytes: int = 16 * 2**20
+    hard_frame_bytes: int = 64 * 2**20
+    default_prompt: str | None = None
+    action_dim: int | None = None
+    agent: AgentConfig = AgentConfig()
+    seed: int = 0
+    warmup: bool = True
+
+    def __post_init__(self):
+        if not 0 < self.max_frame_bytes <= self.hard_frame_bytes:
+            raise ValueError(
+                "need 0 < max_frame_bytes <= hard_frame_bytes, got "
+                f"{self.max_frame_bytes}, {self.hard_frame_bytes}"
+            )
+        if self.api_key is not None and not self.api_key.strip():
+            raise ValueError("api_key must not be empty")
+
+
+@dataclasses.dataclass
+class Session:
+    """One connection = one environment."""
+
+    id: int
+    agent: SketchAgent | None = None
+    instruction: str | None = None
+    image_shape: tuple[int, int] | None = None
+    episode: int = -1
+    step: int = 0
+    requests: int = 0
+
+
+class PolicyServer:
+    """See the module docstring. `run()` serves until interrupted; `start()` serves on a background
+    thread (tests, benchmarks) and returns once listening; `stop()` shuts it down."""
+
+    def __init__(self, policy: Policy, config: ServerConfig = ServerConfig(), *, editor=None):
+        self.policy, self.config, self.editor = policy, config, editor
+        stats = policy.norm_stats
+        self.state_dim = stats.state.dim if stats is not None else None
+        self.action_dim = int(
+            config.action_dim or (stats.action.dim if stats is not None else policy.model.config.action_dim)
+        )
+        if stats is not None and stats.action.dim != self.action_dim:
+            raise ValueError(f"action_dim {self.action_dim} differs from the norm stats' {stats.action.dim}")
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sketcher-infer")
+        self._ids = itertools.count()
+        self._sessions: dict[int, Session] = {}
+        self.stats = {"connections": 0, "requests": 0, "errors": 0}
+        self.port: int | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._failure: BaseException | None = None
+        self._announce = False
+
+    # -- metadata and health ----------------------------------------------------------------------
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        p, cfg = self.policy, self.config
+        return {
+            "server": "sketcher-jax",
+            "protocol": "openpi-websocket",
+            "action_dim": self.action_dim,
+            "action_horizon": int(p.horizon),
+            "chunk_length": int(cfg.agent.replan_every or p.horizon),
+            "image_size": int(p.image_size),
+            "state_dim": self.state_dim,
+            "observation_keys": cfg.obs_map.to_dict(),
+            "default_prompt": cfg.default_prompt,
+            "max_frame_bytes": cfg.max_frame_bytes,
+            "editor": self.editor is not None,
+            "response_keys": [
+                "actions",
+                "mode",
+                "subtask",
+                "sketch",
+                "reasoning",
+                "history",
+                "episode_step",
+                "counts",
+                "server_timing",
+            ],
+        }
+
+    def health(self) -> dict[str, Any]:
+        return {"status": "ok", "sessions": len(self._sessions), **self.stats}
+
+    # -- request -> observation --------------------------------------------------------------------
+
+    def parse_observation(self, obs: Any) -> dict[str, Any]:
+        """The agent inputs of one request; `ProtocolError` naming the missing / malformed key."""
+        m = self.config.obs_map
+        if not isinstance(obs, dict):
+            raise ProtocolError(f"a request must be a map of observation keys, got {type(obs).__name__}")
+
+        def get(key: str, what: str):
+            try:
+                return lookup(obs, key)
+            except KeyError:
+                have = sorted(str(k) for k in obs)[:20]
+                raise ProtocolError(
+                    f"missing observation key {key!r} ({what}); the request has keys {have}. "
+                    "Change the key table with --obs-map / --obs-key."
+                ) from None
+
+        base, wrist = image(get(m.base, "base image"), m.base), image(get(m.wrist, "wrist image"), m.wrist)
+        for key, x in ((m.base, base), (m.wrist, wrist)):
+            if max(x.shape[:2]) > MAX_IMAGE_SIDE:
+                raise ProtocolError(f"{key!r} is {x.shape[1]}x{x.shape[0]}; images up to {MAX_IMAGE_SIDE} px")
+        state = np.concatenate([vector(get(k, "state"), k) for k in m.state])
+        limit = self.policy.model.config.action_dim
+        if self.state_dim is not None and len(state) != self.state_dim:
+            raise ProtocolError(f"state has {len(state)} dims, the policy's norm stats {self.state_dim}")
+        if len(state) > limit:
+            raise ProtocolError(f"state has {len(state)} dims, more than the model's {limit}")
+        try:
+            prompt = lookup(obs, m.prompt)
+        except KeyError:
+            prompt = self.config.default_prompt
+            if prompt is None:
+                raise ProtocolError(f"missing observation key {m.prompt!r} (the instruction)") from None
+        if isinstance(prompt, bytes):
+            prompt = prompt.decode("utf-8", "replace")
+        if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU" and prompt.size == 1:
+            prompt = str(prompt.item())
+        if not isinstance(prompt, str) or not prompt.strip():
+            raise ProtocolError(f"{m.prompt!r} must be a non-empty string, got {type(prompt).__name__}")
+        try:
+            reset = bool(lookup(obs, m.reset))
+        except KeyError:
+            reset = False
+        except (TypeError, ValueError):
+            raise ProtocolError(f"{m.reset!r} must be a boolean") from None
+        return {
+            "base": base,
+            "wrist": wrist,
+            "state": state,
+            "prompt": " ".join(prompt.split()),
+            "reset": reset,
+        }
+
+    # -- inference (worker thread) -----------------------------------------------------------------
+
+    def _on_sketch(self, session: Session):
+        if self.editor is None:
+            return None
+
+        def callback(i, observation, proposed):
+            return self.editor(i, {**observation, "session": session.id, "step": session.step}, proposed)
+
+        return callback
+
+    def infer(self, session: Session, x: dict[str, Any]) -> dict[str, Any]:
+        """One request of `session` (already parsed): a fresh decision and its chunk."""
+        shape = x["base"].shape[:2]
+        if session.agent is None or x["reset"] or x["prompt"] != session.instruction:
+            session.agent = SketchAgent(
+                self.policy, self.config.agent, action_dim=self.action_dim, on_sketch=self._on_sketch(session)
+            )
+            session.episode += 1
+            key = jax.random.fold_in(
+                jax.random.fold_in(jax.random.key(self.config.seed), session.id), session.episode
+            )
+            session.agent.reset([x["prompt"]], key)
+            session.instruction, session.image_shape, session.step = x["prompt"], shape, 0
+        elif shape != session.image_shape:
+            h, w = session.image_shape
+            raise ProtocolError(
+                f"base image is {shape[1]}x{shape[0]} but this episode started with {w}x{h} (sketches live "
+                "in its pixels): keep the size, or start a new episode with the reset key"
+            )
+        agent = session.agent
+        before = {k: int(agent.counts[k][0]) for k in REQUEST_COUNTERS}
+        try:
+            chunk = agent.act_chunk(x["base"][None], x["wrist"][None], x["state"][None])
+        except Exception:
+            session.agent = None  # memory may be half updated: the next request starts a new episode
+            raise
+        m = agent.memory[0]
+        counts = {k: int(agent.counts[k][0]) - before[k] for k in REQUEST_COUNTERS}
+        out = {
+            "actions": np.asarray(chunk[0], np.float32),
+            "mode": "reasoning" if counts["reasoning_calls"] else "action",
+            "subtask": m.subtask,
+            "sketch": None if m.sketch is None else m.sketch.to_json(),
+            "reasoning": m.reasoning,
+            "history": list(m.history),
+            "episode_step": session.step,
+            "counts": counts,
+        }
+        session.step += 1
+        return out
+
+    def warmup(self) -> float:
+        """Compiles decide / reason / act for batch size 1; returns the seconds it took."""
+        t = time.perf_counter()
+        p, S = self.policy, self.policy.image_size
+        img = np.zeros((1, S, S, 3), np.uint8)
+        batch = p.batch(
+            img,
+            img,
+            img,
+            np.zeros(1, bool),
+            [p.sketch_fields(None, S, S)],
+            [p.prompt("warm up", [], None)],
+            np.zeros((1, self.state_dim or 1), np.float32),
+        )
+        cache, logits, _, state = p.decide(p.params, batch, np.ones(1, bool))
+        key = jax.random.key(0)
+        jax.block_until_ready(p.act(p.params, cache, state, key))
+        jax.block_until_ready(
+            p.reason(p.params, cache, logits, key, np.zeros(1, bool), np.zeros(1, np.float32))
+        )
+        return time.perf_counter() - t
+
+    # -- websocket handling ------------------------------------------------------------------------
+
+    def _authorized_header(self, request: Request) -> bool:
+        key = self.config.api_key
+        if key is None:
+            return True
+        got = request.headers.get("Authorization", "")
+        return hmac.compare_digest(got.encode(), f"Api-Key {key}".encode())
+
+    def _authorized_query(self, query: dict[str, list[str]]) -> bool:
+        key = self.config.api_key
+        if key is None:
+            return True
+        got = (query.get("api_key") or [""])[0]
+        return hmac.compare_digest(got.encode(), key.encode())
+
+    def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        url = urlsplit(request.path)
+        query = parse_qs(url.query)
+        upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
+        if url.path == "/healthz":
+            return _response(http.HTTPStatus.OK, json.dumps(self.health()) + "\n", "application/json")
+        if url.path.startswith("/editor") and self.editor is not None:
+            if not self._authorized_query(query):
+                return _response(http.HTTPStatus.UNAUTHORIZED, "editor: missing or wrong ?api_key=\n")
+            if url.path == "/editor/ws" and upgrade:
+                return None
+            page = self.editor.http(url.path.removeprefix("/editor") or "/")
+            if page is None:
+                return _response(http.HTTPStatus.NOT_FOUND, f"no such page: {url.path}\n")
+            return _response(http.HTTPStatus.OK, *page)
+        if url.path != "/":
+            return _response(http.HTTPStatus.NOT_FOUND, f"no such endpoint: {url.path}\n")
+        if not self._authorized_header(request):
+            log.info("refused a connection from %s: missing or wrong API key", connection.remote_address)
+            return _response(
+                http.HTTPStatus.UNAUTHORIZED, "missing or wrong 'Authorization: Api-Key <key>' header\n"
+            )
+        if not upgrade:
+            return _response(
+                http.HTTPStatus.UPGRADE_REQUIRED,
+                "sketcher-jax policy server: connect with a websocket client\n",
+            )
+        return None
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        if urlsplit(ws.request.path).path == "/editor/ws":
+            await self.editor.handle(ws)
+            return
+        session = Session(next(self._ids))
+        self._sessions[session.id] = session
+        self.stats["connections"] += 1
+        loop = asyncio.get_running_loop()
+        prev_total = None
+        try:
+            await ws.send(pack(self.metadata))
+            async for message in ws:
+                t0 = time.perf_counter()
+                try:
+                    if isinstance(message, str):
+                        raise ProtocolError("expected a binary msgpack frame, got a text frame")
+                    limit = self.config.max_frame_bytes
+                    if len(message) > limit:
+                        raise ProtocolError(f"frame of {len(message)} bytes exceeds the limit of {limit}")
+                    x = self.parse_observation(unpack(message))
+                    t1 = time.perf_counter()
+                    out = await loop.run_in_executor(self._executor, self._timed_infer, session, x)
+                    out["server_timing"]["queue_ms"] = (out.pop("_start") - t1) * 1e3
+                    if prev_total is not None:
+                        out["server_timing"]["prev_total_ms"] = prev_total
+                    await ws.send(pack(out))
+                    self.stats["requests"] += 1
+                except ProtocolError as e:
+                    self.stats["errors"] += 1
+                    await ws.send(f"error: {e}")
+                except ConnectionClosed:
+                    raise
+                except Exception as e:  # a bug or a model failure: report it, keep serving
+                    self.stats["errors"] += 1
+                    log.exception("session %d: inference failed", session.id)
+                    await ws.send(
+                        f"error: inference failed: {type(e).__name__}: {e}\n{traceback.format_exc()}"
+                    )
+                prev_total = (time.perf_counter() - t0) * 1e3
+        except ConnectionClosed:
+            pass
+        finally:
+            self._sessions.pop(session.id, None)
+
+    def _timed_infer(self, session, x):
+        t = time.perf_counter()
+        out = self.infer(session, x)
+        out["server_timing"] = {"infer_ms": (time.perf_counter() - t) * 1e3}
+        out["_start"] = t
+        return out
+
+    # -- running -----------------------------------------------------------------------------------
+
+    async def serve_async(self) -> None:
+        """Serves until `stop()` (or the task is cancelled)."""
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        if self.editor is not None:
+            self.editor.attach(self._loop)
+        async with serve(
+            self._handler,
+            self.config.host,
+            self.config.port,
+            process_request=self._process_request,
+            compression=None,
+            max_size=self.config.hard_frame_bytes,
+            ping_interval=20,
+            ping_timeout=60,
+        ) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            log.info("serving on ws://%s:%d", self.config.host, self.port)
+            if self._announce:
+                print(f"sketcher-serve listening on ws://{self.config.host}:{self.port}", flush=True)
+            self._ready.set()
+            await self._stop.wait()
+
+    def run(self) -> None:
+        """Serves until interrupted, printing "sketcher-serve listening on ws://HOST:PORT" when ready."""
+        self._announce = True
+        if self.config.warmup:
+            log.info("compiled the policy in %.1f s", self.warmup())
+        asyncio.run(self.serve_async())
+
+    def start(self, timeout: float = 120.0) -> PolicyServer:
+        """Serves on a daemon thread; returns once listening (raises what the server failed with)."""
+        if self.config.warmup:
+            self.warmup()
+
+        def target():
+            try:
+                asyncio.run(self.serve_async())
+            except BaseException as e:  # reported to start()
+                self._failure = e
+                self._ready.set()
+
+        self._thread = threading.Thread(target=target, name="sketcher-serve", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout) or self._failure is not None:
+            raise RuntimeError(f"the policy server did not start: {self._failure!r}")
+        return self
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(10)
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+def _response(
+    status: http.HTTPStatus, body: str | bytes, content_type: str = "text/plain; charset=utf-8"
+) -> Response:
+    data = body.encode() if isinstance(body, str) else body
+    headers = Headers(
+        [
+            ("Connection", "close"),
+            ("Content-Length", str(len(data))),
+            ("Content-Type", content_type),
+            ("Cache-Control", "no-store"),
+        ]
+    )
+    return Response(status.value, status.phrase, headers, data)
