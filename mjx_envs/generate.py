@@ -429,12 +429,18 @@ def write_generated(
     progress: bool = True,
     name: str = "",
     disturb: float = 0.0,
+    format: str = "sketcher",
 ) -> tuple[dict, list[GenerationStats]]:
     """Generates every task's episodes into one dataset at `out`, streamed and written atomically.
 
-    Returns (dataset info, per-task stats). Any error (bad task, generation failure, nothing kept,
-    interrupt) leaves no dataset behind: `write_dataset` renames its temporary directory only at the end.
+    `format`: "sketcher" (our array_record episodes, what training reads) or "rlds" (a TFDS-format RLDS
+    dataset with array_record shards, `sketcher_jax.data.rlds` SKETCHER layout, annotation included;
+    opens with `tfds.builder_from_directory`). Returns (info, per-task stats); for "rlds" the info
+    holds `num_episodes` and `num_steps` only. Any error (bad task, generation failure, nothing kept,
+    interrupt) leaves no dataset behind: the writers rename their temporary directory only at the end.
     """
+    if format not in ("sketcher", "rlds"):
+        raise ValueError(f"format must be 'sketcher' or 'rlds', got {format!r}")
     for t in tasks:
         if t not in mjx_envs.TASKS:
             raise ValueError(f"unknown task {t!r}; available tasks: {', '.join(sorted(mjx_envs.TASKS))}")
@@ -457,7 +463,20 @@ def write_generated(
             )
             log.info(st.summary())
 
-    info = write_dataset(out, stream(), overwrite=overwrite, name=name or "mjx_" + "+".join(tasks))
+    name = name or "mjx_" + "+".join(tasks)
+    if format == "rlds":
+        from sketcher_jax.data.rlds import write_rlds
+
+        steps = [0]
+
+        def counted():
+            for ep in stream():
+                steps[0] += ep.num_steps
+                yield ep
+
+        n = write_rlds(out, counted(), name=re.sub(r"[^a-z0-9_]", "_", name.lower()), overwrite=overwrite)
+        return {"num_episodes": n, "num_steps": steps[0]}, all_stats
+    info = write_dataset(out, stream(), overwrite=overwrite, name=name)
     return info, all_stats
 
 
@@ -563,6 +582,12 @@ def main(argv=None) -> int:
         metavar="P",
         help="probability per episode of a disturbance (an object moved mid-episode; a scene change)",
     )
+    p.add_argument(
+        "--format",
+        choices=("sketcher", "rlds"),
+        default="sketcher",
+        help="sketcher: our episodes (training reads these); rlds: TFDS-format RLDS (array_record)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -586,6 +611,7 @@ def main(argv=None) -> int:
         overwrite=a.overwrite,
         progress=not a.no_progress,
         disturb=a.disturb,
+        format=a.format,
     )
     for st in stats:
         print(st.summary())

@@ -139,6 +139,22 @@ def test_cli_writes_a_readable_dataset(episodes, tmp_path, capsys):
         generate.main(args)
 
 
+def test_cli_writes_tfds_rlds(episodes, tmp_path):
+    """`--format rlds`: a TFDS-format RLDS dataset that tfds opens and our RLDS reader maps back to the
+    same episodes, annotation included."""
+    import tensorflow_datasets as tfds
+
+    from sketcher_jax.data.rlds import SKETCHER, RLDSReader
+
+    out = tmp_path / "rlds"
+    args = ["--task", TASK, "--episodes", str(N), "--out", str(out), "--seed", str(SEED), "--format", "rlds"]
+    assert generate.main([*args, "--image-size", str(SIZE), "--chunk", str(CHUNK), "--no-progress"]) == 0
+    builder = tfds.builder_from_directory(str(out))
+    assert builder.info.splits["train"].num_examples == N
+    for a, b in zip(episodes, RLDSReader(out, mapping=SKETCHER)):
+        _same(a, b)
+
+
 def test_generation_error_leaves_no_dataset(episodes, tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         yield episodes[0]
