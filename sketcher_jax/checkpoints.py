@@ -194,7 +194,7 @@ def load_export(path: str | os.PathLike, *, shardings: Any = None) -> tuple[dict
     `shardings`: None (first local device), one `jax.sharding.Sharding` for every leaf, or a pytree
     of shardings shaped like the params. The tree is validated against the config before any array
     is read."""
-    path = Path(path)
+    path = Path(path).expanduser().absolute()  # Orbax reads relative paths as something else
     model_config, metadata = read_export_info(path)
     stored = _tree_metadata(path / PARAMS_DIR)
     check_params(stored, model_config, what=f"params in {path / PARAMS_DIR}")

@@ -77,3 +77,10 @@ def test_policy_load_errors(exported, tmp_path):
         evaluate.main(["--task", "stack_blocks", "--policy", str(tmp_path / "nowhere")])
     with pytest.raises(SystemExit):
         evaluate.main(["--task", "no_such_task", "--policy", "expert"])
+
+
+def test_policy_loads_from_a_relative_path(exported, monkeypatch):
+    """As the README's quickstart calls it (`--policy runs/quickstart/export`)."""
+    monkeypatch.chdir(exported.parent)
+    policy = Policy.load(exported.name)
+    assert policy.image_size == 64 and policy.norm_stats is not None
