@@ -12,11 +12,10 @@ produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameter
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import jax
 import numpy as np
+from model_bench import _time  # benchmarks/ is on sys.path when run as a script
 
 from sketcher_jax.agent import Policy
 from sketcher_jax.models import SketcherModel, get_model_config
@@ -26,16 +25,6 @@ from sketcher_jax.text import Tokenizer
 SKETCH = Sketch(
     boxes=((40, 60, 90, 110),), points=((65, 85),), star_points=((150, 120),), arrows=((65, 85, 150, 120),)
 )
-
-
-def _median_s(fn, *args, iters: int) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(iters):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def synthetic_batch(policy: Policy, batch: int, prompt_tokens: int, seed: int = 0) -> dict:
@@ -66,10 +55,10 @@ def bench(variant: str, batches: list[int], reason_tokens: int, prompt_tokens: i
         temp = np.zeros(b, np.float32)
         cache, logits, _, state = policy.decide(params, batch, force)
         key = jax.random.key(1)
-        decide_s = _median_s(policy.decide, params, batch, force, iters=iters)
-        reason_s = _median_s(policy.reason, params, cache, logits, key, active, temp, iters=iters)
+        decide_s = _time(policy.decide, params, batch, force, iters=iters)
+        reason_s = _time(policy.reason, params, cache, logits, key, active, temp, iters=iters)
         _, lengths = policy.reason(params, cache, logits, key, active, temp)
-        act_s = _median_s(policy.act, params, cache, state, key, iters=iters)
+        act_s = _time(policy.act, params, cache, state, key, iters=iters)
         n = int(np.max(np.asarray(lengths)))
         rows.append(
             dict(

@@ -70,23 +70,27 @@ GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the 
 # -- compiled rollout ---------------------------------------------------------------------------------
 
 
-def _rollout_fns(task: str, image_size: int, disturb: float = 0.0):
+def rollout_fns(task: str, image_size: int, disturb: float = 0.0, masks: bool = False):
     """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
-    and (task, image size, disturbance probability).
+    and (task, image size, disturbance probability, masks). With `masks`, every record also holds
+    "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation sees;
+    `sketcher_jax.data.agreement`).
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
-    return _build_rollout_fns(str(task), int(image_size), float(disturb))
+    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks))
 
 
 @functools.cache
-def _build_rollout_fns(task: str, image_size: int, disturb: float):
+def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool):
     from mjx_envs.render import Renderer
 
     env = mjx_envs.make(task, image_width=image_size, image_height=image_size, disturb_prob=disturb)
     renderer = Renderer(
         env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
     )
+    geom_body = jnp.asarray(env.mj_model.geom_bodyid, jnp.int32)  # an object's pixels: any geom of its body
+    obj_body = jnp.asarray(env.obj_body, jnp.int32)
 
     def reset_one(rng):
         s = env.reset(rng)
@@ -111,6 +115,10 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float):
             "disturbed": s.info["disturbed"] & (s.info["disturb_step"] == s.info["step"]),  # moved at t
             **{f"gt_{key}": v for key, v in gt.items() if key != "subtask"},
         }
+        if masks:
+            seg = images[scene.EGO_CAMERA]["segmentation"]  # geom ids, -1 = background
+            body = jnp.where(seg >= 0, geom_body[jnp.maximum(seg, 0)], -1)
+            rec["masks"] = body[None] == obj_body[:, None, None]
         return nxt, es, rec
 
     return env, renderer, jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
@@ -317,7 +325,7 @@ def iter_episodes(
     stats = stats if stats is not None else GenerationStats(task)
     stats.requested += num_episodes
     t_start = time.perf_counter()
-    env, _, reset, step = _rollout_fns(task, int(image_size), float(disturb))
+    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb))
     max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
     bar = None

@@ -107,44 +107,9 @@ def mjx_episodes_with_masks(
     import jax
     import jax.numpy as jnp
 
-    import mjx_envs
-    from mjx_envs import expert, generate, scene, sketch_gt
-    from mjx_envs.render import Renderer
+    from mjx_envs import generate
 
-    env = mjx_envs.make(task, image_width=image_size, image_height=image_size)
-    renderer = Renderer(
-        env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
-    )
-    geom_body = jnp.asarray(env.mj_model.geom_bodyid, jnp.int32)  # an object's pixels: any geom of its body
-    obj_body = jnp.asarray(env.obj_body, jnp.int32)
-    nsub = env.task.num_subtasks
-
-    def reset_one(rng):
-        s = env.reset(rng)
-        return s, expert.init(env, s)
-
-    def step_one(s, es):
-        images = renderer.render(s.data)
-        gt = sketch_gt.gt_arrays(env, s)
-        k = jnp.minimum(s.info["subtask"], nsub - 1)
-        obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
-        action, es = expert.act(env, s, es)
-        nxt = env.step(s, action)
-        seg = images[scene.EGO_CAMERA]["segmentation"]
-        rec = {
-            "base_rgb": images[scene.EGO_CAMERA]["rgb"],
-            "wrist_rgb": images[scene.WRIST_CAMERA]["rgb"],
-            "state": s.obs["state"],
-            "action": action,
-            "subtask": s.info["subtask"],
-            "obj": jnp.asarray(obj, jnp.int32),
-            "failed": nxt.info["failed"],
-            "masks": jnp.where(seg >= 0, geom_body[jnp.maximum(seg, 0)], -1)[None] == obj_body[:, None, None],
-            **{f"gt_{key}": v for key, v in gt.items() if key != "subtask"},
-        }
-        return nxt, es, rec
-
-    reset, step = jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+    env, _, reset, step = generate.rollout_fns(task, image_size, masks=True)
     objects = generate._objects(env)
     chunk = min(chunk, num_episodes)
     for c0 in range(0, num_episodes, chunk):

@@ -22,7 +22,6 @@ import hmac
 import http
 import json
 import logging
-import threading
 from importlib import resources
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -30,12 +29,12 @@ from urllib.parse import parse_qs, urlsplit
 import cv2
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from sketcher_jax.editor.annotate import AnnotationError, AnnotationStore
 from sketcher_jax.editor.live import LiveEditor, Proposal
+from sketcher_jax.serve.background import BackgroundServer, http_response
 from sketcher_jax.sketch import SketchError
 
 log = logging.getLogger(__name__)
@@ -194,25 +193,12 @@ def _int(msg: dict, key: str) -> int:
     return v
 
 
-def response(status: http.HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8", **extra):
-    data = body.encode()
-    headers = Headers(
-        [("Content-Length", str(len(data))), ("Content-Type", content_type), ("Cache-Control", "no-store")]
-    )
-    for k, v in extra.items():
-        headers[k.replace("_", "-")] = v
-    return Response(status.value, status.phrase, headers, data)
-
-
-class EditorServer:
+class EditorServer(BackgroundServer):
     """The editor on its own port (no policy server): `start()` serves on a daemon thread."""
 
     def __init__(self, app: EditorApp, host: str = "127.0.0.1", port: int = 8001, api_key: str | None = None):
         self.app, self.host, self.port, self.api_key = app, host, port, api_key
-        self._ready, self._thread = threading.Event(), None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._failure: BaseException | None = None
+        self._init_background()
         self._announce = False
 
     @property
@@ -222,9 +208,9 @@ class EditorServer:
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         url = urlsplit(request.path)
         if url.path == "/healthz":
-            return response(http.HTTPStatus.OK, '{"status": "ok"}\n', "application/json")
+            return http_response(http.HTTPStatus.OK, '{"status": "ok"}\n', "application/json")
         if url.path == "/":
-            return response(
+            return http_response(
                 http.HTTPStatus.FOUND,
                 "see /editor\n",
                 Location="/editor" + (f"?{url.query}" * bool(url.query)),
@@ -232,17 +218,16 @@ class EditorServer:
         if self.api_key is not None:
             got = (parse_qs(url.query).get("api_key") or [""])[0]
             if not hmac.compare_digest(got.encode(), self.api_key.encode()):
-                return response(http.HTTPStatus.UNAUTHORIZED, "editor: missing or wrong ?api_key=\n")
+                return http_response(http.HTTPStatus.UNAUTHORIZED, "editor: missing or wrong ?api_key=\n")
         if url.path == "/editor/ws" and "websocket" in request.headers.get("Upgrade", "").lower():
             return None
         page = self.app.http(url.path.removeprefix("/editor")) if url.path.startswith("/editor") else None
         if page is None:
-            return response(http.HTTPStatus.NOT_FOUND, f"no such page: {url.path}\n")
-        return response(http.HTTPStatus.OK, *page)
+            return http_response(http.HTTPStatus.NOT_FOUND, f"no such page: {url.path}\n")
+        return http_response(http.HTTPStatus.OK, *page)
 
     async def serve_async(self) -> None:
-        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
-        self.app.attach(self._loop)
+        self.app.attach(self._listening())
         async with serve(
             self.app.handle,
             self.host,
@@ -260,23 +245,3 @@ class EditorServer:
     def run(self) -> None:
         self._announce = True
         asyncio.run(self.serve_async())
-
-    def start(self, timeout: float = 30.0) -> EditorServer:
-        def target():
-            try:
-                asyncio.run(self.serve_async())
-            except BaseException as e:
-                self._failure = e
-                self._ready.set()
-
-        self._thread = threading.Thread(target=target, name="sketch-editor", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout) or self._failure is not None:
-            raise RuntimeError(f"the editor server did not start: {self._failure!r}")
-        return self
-
-    def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        if self._thread is not None:
-            self._thread.join(10)

@@ -37,7 +37,6 @@ import http
 import itertools
 import json
 import logging
-import threading
 import time
 import traceback
 from typing import Any
@@ -46,11 +45,11 @@ from urllib.parse import parse_qs, urlsplit
 import jax
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from sketcher_jax.agent import AgentConfig, Policy, SketchAgent
+from sketcher_jax.serve.background import BackgroundServer, http_response
 from sketcher_jax.serve.protocol import (
     ObservationMap,
     ProtocolError,
@@ -127,7 +126,7 @@ class Session:
     requests: int = 0
 
 
-class PolicyServer:
+class PolicyServer(BackgroundServer):
     """See the module docstring. `run()` serves until interrupted; `start()` serves on a background
     thread (tests, benchmarks) and returns once listening; `stop()` shuts it down."""
 
@@ -145,11 +144,7 @@ class PolicyServer:
         self._sessions: dict[int, Session] = {}
         self.stats = {"connections": 0, "requests": 0, "errors": 0}
         self.port: int | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._failure: BaseException | None = None
+        self._init_background()
         self._announce = False
 
     # -- metadata and health ----------------------------------------------------------------------
@@ -334,25 +329,25 @@ class PolicyServer:
         query = parse_qs(url.query)
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
         if url.path == "/healthz":
-            return _response(http.HTTPStatus.OK, json.dumps(self.health()) + "\n", "application/json")
+            return http_response(http.HTTPStatus.OK, json.dumps(self.health()) + "\n", "application/json")
         if url.path.startswith("/editor") and self.editor is not None:
             if not self._authorized_query(query):
-                return _response(http.HTTPStatus.UNAUTHORIZED, "editor: missing or wrong ?api_key=\n")
+                return http_response(http.HTTPStatus.UNAUTHORIZED, "editor: missing or wrong ?api_key=\n")
             if url.path == "/editor/ws" and upgrade:
                 return None
             page = self.editor.http(url.path.removeprefix("/editor") or "/")
             if page is None:
-                return _response(http.HTTPStatus.NOT_FOUND, f"no such page: {url.path}\n")
-            return _response(http.HTTPStatus.OK, *page)
+                return http_response(http.HTTPStatus.NOT_FOUND, f"no such page: {url.path}\n")
+            return http_response(http.HTTPStatus.OK, *page)
         if url.path != "/":
-            return _response(http.HTTPStatus.NOT_FOUND, f"no such endpoint: {url.path}\n")
+            return http_response(http.HTTPStatus.NOT_FOUND, f"no such endpoint: {url.path}\n")
         if not self._authorized_header(request):
             log.info("refused a connection from %s: missing or wrong API key", connection.remote_address)
-            return _response(
+            return http_response(
                 http.HTTPStatus.UNAUTHORIZED, "missing or wrong 'Authorization: Api-Key <key>' header\n"
             )
         if not upgrade:
-            return _response(
+            return http_response(
                 http.HTTPStatus.UPGRADE_REQUIRED,
                 "sketcher-jax policy server: connect with a websocket client\n",
             )
@@ -413,7 +408,7 @@ class PolicyServer:
 
     async def serve_async(self) -> None:
         """Serves until `stop()` (or the task is cancelled)."""
-        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        self._listening()
         if self.editor is not None:
             self.editor.attach(self._loop)
         async with serve(
@@ -441,41 +436,11 @@ class PolicyServer:
         asyncio.run(self.serve_async())
 
     def start(self, timeout: float = 120.0) -> PolicyServer:
-        """Serves on a daemon thread; returns once listening (raises what the server failed with)."""
+        """Compiles (with `warmup`), then serves on a daemon thread; returns once listening."""
         if self.config.warmup:
             self.warmup()
-
-        def target():
-            try:
-                asyncio.run(self.serve_async())
-            except BaseException as e:  # reported to start()
-                self._failure = e
-                self._ready.set()
-
-        self._thread = threading.Thread(target=target, name="sketcher-serve", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout) or self._failure is not None:
-            raise RuntimeError(f"the policy server did not start: {self._failure!r}")
-        return self
+        return super().start(timeout)
 
     def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        if self._thread is not None:
-            self._thread.join(10)
+        super().stop()
         self._executor.shutdown(wait=False, cancel_futures=True)
-
-
-def _response(
-    status: http.HTTPStatus, body: str | bytes, content_type: str = "text/plain; charset=utf-8"
-) -> Response:
-    data = body.encode() if isinstance(body, str) else body
-    headers = Headers(
-        [
-            ("Connection", "close"),
-            ("Content-Length", str(len(data))),
-            ("Content-Type", content_type),
-            ("Cache-Control", "no-store"),
-        ]
-    )
-    return Response(status.value, status.phrase, headers, data)

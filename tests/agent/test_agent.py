@@ -6,11 +6,11 @@ import jax
 import numpy as np
 import pytest
 
-from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy, SketchAgent
+from sketcher_jax.agent import AgentConfig, OracleCorrector, SketchAgent
 from sketcher_jax.data.samples import SKETCH_PREFIX
-from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.sketch import Sketch, to_arrays
-from sketcher_jax.text import Tokenizer, format_reasoning
+from sketcher_jax.text import format_reasoning
+from tests.agent._scripted import scripted_policy
 
 B, S, P = 3, 64, 13
 GOOD = Sketch(
@@ -19,40 +19,9 @@ GOOD = Sketch(
 OTHER = Sketch(boxes=((5, 40, 20, 60),), points=((12, 50),))
 
 
-class Scripted(Policy):
-    """A real tiny policy whose gate and reasoning text follow a script: `gates[call]` is the gate per
-    row (True = <BOR>) and `texts` a queue of reasoning texts per row."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.gates, self.texts, self.decide_calls = [], {}, 0
-        real_decide = self.decide
-
-        def decide(params, batch, force):
-            cache, logits, gate, state = real_decide(params, batch, force)
-            want = self.gates[min(self.decide_calls, len(self.gates) - 1)]
-            self.decide_calls += 1
-            c = self.model.config
-            gate = np.where(np.asarray(force), c.boa_id, np.where(want, c.bor_id, c.boa_id))
-            return cache, logits, gate, state
-
-        def reason(params, cache, logits, rng, active, temperature):
-            R = self.max_reasoning_tokens
-            tokens = np.full((B, R), self.tokenizer.pad_id, np.int32)
-            lengths = np.zeros(B, np.int32)
-            for i in np.flatnonzero(np.asarray(active)):
-                ids = [*self.tokenizer.encode(self.texts[i].pop(0)), self.tokenizer.eor_id][:R]
-                tokens[i, : len(ids)], lengths[i] = ids, len(ids)
-            return tokens, lengths
-
-        self.decide, self.reason = decide, reason
-
-
 @pytest.fixture(scope="module")
 def policy():
-    model = SketcherModel(get_model_config("tiny"))
-    params = model.init(jax.random.key(0))
-    return Scripted(model, params, Tokenizer(), max_len=448, max_reasoning_tokens=160)
+    return scripted_policy()
 
 
 def obs(seed=0):
@@ -66,7 +35,7 @@ def reasoning(subtask, sketch=GOOD):
 
 
 def script(policy, gates, texts):
-    policy.gates, policy.texts, policy.decide_calls = gates, {i: list(t) for i, t in texts.items()}, 0
+    policy.script(gates, texts)
 
 
 def fresh(policy, gates, texts, **kw):

@@ -6,47 +6,19 @@ import jax
 import numpy as np
 import pytest
 
-from sketcher_jax.agent import AgentConfig, Policy, SketchAgent
-from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.agent import AgentConfig, SketchAgent
 from sketcher_jax.sketch import Sketch
-from sketcher_jax.text import Tokenizer, format_reasoning
+from sketcher_jax.text import format_reasoning
+from tests.agent._scripted import scripted_policy
 
 B, S, P = 2, 64, 13
 GOOD = Sketch(boxes=((10, 10, 30, 30),), points=((20, 20),))
 EDITED = Sketch(boxes=((10, 10, 40, 44),), points=((20, 20),))
 
 
-class Scripted(Policy):
-    """Gate per decide call from `gates` (True = <BOR>), reasoning texts from `texts[row]`."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.gates, self.texts, self.decide_calls = [[False] * B], {}, 0
-        real_decide = self.decide
-
-        def decide(params, batch, force):
-            cache, logits, _, state = real_decide(params, batch, force)
-            want = self.gates[min(self.decide_calls, len(self.gates) - 1)]
-            self.decide_calls += 1
-            c = self.model.config
-            gate = np.where(np.asarray(force), c.boa_id, np.where(want, c.bor_id, c.boa_id))
-            return cache, logits, gate, state
-
-        def reason(params, cache, logits, rng, active, temperature):
-            R = self.max_reasoning_tokens
-            tokens, lengths = np.full((B, R), self.tokenizer.pad_id, np.int32), np.zeros(B, np.int32)
-            for i in np.flatnonzero(np.asarray(active)):
-                ids = [*self.tokenizer.encode(self.texts[i].pop(0)), self.tokenizer.eor_id][:R]
-                tokens[i, : len(ids)], lengths[i] = ids, len(ids)
-            return tokens, lengths
-
-        self.decide, self.reason = decide, reason
-
-
 @pytest.fixture(scope="module")
 def policy():
-    model = SketcherModel(get_model_config("tiny"))
-    return Scripted(model, model.init(jax.random.key(0)), Tokenizer(), max_len=448, max_reasoning_tokens=120)
+    return scripted_policy(max_reasoning_tokens=120)
 
 
 def obs(seed=0):
@@ -55,7 +27,7 @@ def obs(seed=0):
 
 
 def agent_for(policy, gates, texts, config=None, **kw):
-    policy.gates, policy.texts, policy.decide_calls = gates, {i: list(t) for i, t in texts.items()}, 0
+    policy.script(gates, texts)
     agent = SketchAgent(policy, config or AgentConfig(), action_dim=5, **kw)
     agent.reset(["stack the blocks"] * B, jax.random.key(1))
     return agent

@@ -70,7 +70,7 @@ def test_shapes_annotation_sketches_and_text(episodes):
 def test_boundaries_and_sketch_match_the_env(episodes):
     """Replays the same keys through the cached compiled step: subtask starts = the env's subtask index
     changes, the episode ends SETTLE_STEPS after success, the sketch is the GT at the subtask start."""
-    env, _, reset, step = generate._rollout_fns(TASK, SIZE)
+    env, _, reset, step = generate.rollout_fns(TASK, SIZE)
     state, es = reset(generate._episode_keys(SEED, TASK, 0, N))
     subs, gts = [], []
     for _ in range(env.task.max_steps):
@@ -198,7 +198,7 @@ def test_new_task_with_disturbances_marks_scene_changes():
     task = "place_cups_on_plates"
     eps = generate.generate_episodes(task, N, **KW, disturb=1.0)
     assert len(eps) == N
-    env = generate._rollout_fns(task, SIZE, 1.0)[0]
+    env = generate.rollout_fns(task, SIZE, 1.0)[0]
     lo, hi = env.config.disturb_window
     for ep in eps:
         ann = ep.annotation
