@@ -19,6 +19,7 @@ from __future__ import annotations
 import ast
 import json
 import re
+import warnings
 
 from sketcher_jax.sketch.core import (
     ROTATION_AXES,
@@ -94,7 +95,9 @@ def _decode(obj_text: str) -> dict:
         data = json.loads(obj_text)
     except (ValueError, RecursionError):
         try:
-            data = ast.literal_eval(obj_text)
+            with warnings.catch_warnings():  # model output: no SyntaxWarning noise on the console
+                warnings.simplefilter("ignore", SyntaxWarning)
+                data = ast.literal_eval(obj_text)
         except Exception as e:  # literal_eval raises many types (SyntaxError, MemoryError, ...)
             raise SketchError(f"sketch is neither JSON nor a Python literal: {type(e).__name__}") from None
     if not isinstance(data, dict):
