@@ -183,7 +183,9 @@ def evaluate_expert(
         state, es = reset(rngs[c * chunk : (c + 1) * chunk])
         for t in range(max_steps):
             if writer is not None and c == 0:
-                _record(env, writer, state, None, "expert")
+                _, observe, _ = batched_env_fns(env)
+                ego, _, gt = jax.device_get(observe(state))
+                _record(env, writer, state, ego, gt, None, "expert")
             state, es = step(state, es)
             if t == 0:
                 jax.block_until_ready(state)
@@ -213,10 +215,9 @@ def evaluate_expert(
     )
 
 
-def _record(env, writer: VideoWriter, state, agent, status: str) -> None:
-    """Adds one frame per recorded env: the agent's sketch and subtask, or the ground truth's."""
-    _, observe, _ = batched_env_fns(env)
-    ego, _, gt = jax.device_get(observe(state))
+def _record(env, writer: VideoWriter, state, ego, gt, agent, status: str) -> None:
+    """Adds one frame per recorded env from `state`'s rendered ego view and GT arrays: the agent's
+    sketch and subtask, or (no agent) the ground truth's."""
     sub = np.asarray(state.info["subtask"])
     tvars = jax.device_get(state.info["task"])
     for i in writer.frames:
@@ -298,11 +299,11 @@ def evaluate_agent(
                 break
             extras = [{"gt_sketch": _gt_sketch(env, gt, b)} for b in range(chunk)] if hitl else None
             actions = agent.act(ego, wrist, proprio, extras)
+            if writer is not None and c == 0:  # the view the agent acted on, with its sketch
+                _record(env, writer, state, ego, gt, agent, f"step {t + 1}")
             t2 = time.perf_counter()
             state = jax.block_until_ready(step(state, jnp.asarray(actions)))
             local["physics_s"] += time.perf_counter() - t2
-            if writer is not None and c == 0:
-                _record(env, writer, state, agent, f"step {t + 1}")
             if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
                 compile_s = time.perf_counter() - t_chunk
                 base = {**agent.timers, **local}

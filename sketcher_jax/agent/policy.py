@@ -85,6 +85,7 @@ class Policy:
         self.num_flow_steps = int(num_flow_steps)
         self.image_size = c.vision.image_size
         self.horizon = c.action_horizon
+        self._prompts: dict[tuple, dict[str, np.ndarray]] = {}
         self.decide = jax.jit(self._decide)
         self.reason = jax.jit(self._reason)
         self.act = jax.jit(self._act)
@@ -138,11 +139,17 @@ class Policy:
         return a.astype(np.float32)
 
     def prompt(self, instruction: str, history, subtask: str | None) -> dict[str, np.ndarray]:
-        """Prefix-only text (the model picks the gate): tokens i32[L], input_mask / ar_mask bool[L]."""
-        seq = self.sequences.build(
-            num_images=NUM_IMAGES, instruction=instruction, history=history, subtask=subtask, mode="prefix"
-        )
-        return {"tokens": seq.tokens, "input_mask": seq.input_mask, "ar_mask": seq.ar_mask}
+        """Prefix-only text (the model picks the gate): tokens i32[L], input_mask / ar_mask bool[L].
+        Memoised: an env's prompt changes only when it reasons, but it is asked for at every decision."""
+        key = (instruction, tuple(history), subtask)
+        if key not in self._prompts:
+            if len(self._prompts) >= 4096:
+                self._prompts.clear()
+            seq = self.sequences.build(
+                num_images=NUM_IMAGES, instruction=instruction, history=key[1], subtask=subtask, mode="prefix"
+            )
+            self._prompts[key] = {"tokens": seq.tokens, "input_mask": seq.input_mask, "ar_mask": seq.ar_mask}
+        return self._prompts[key]
 
     def sketch_fields(self, sketch: Sketch | None, width: int, height: int) -> dict[str, np.ndarray]:
         """sketch/* arrays of one sketch in a (width x height) frame (an empty sketch for None)."""

@@ -1,104 +1,74 @@
 """Data: the episode schema and storage, automatic annotation, training samples, norm stats, the
 grain pipeline (mode-balanced reasoning/action sampling), stage corpora and the external readers
-(RLDS/TFDS episodes, LLaVA-JSON conversations)."""
+(RLDS/TFDS episodes, LLaVA-JSON conversations).
 
-from sketcher_jax.data.annotate import (
-    GripperConfig,
-    ObjectInfo,
-    SketchComparison,
-    annotate,
-    compare_annotations,
-    compare_sketches,
-    segment_by_gripper,
-)
-from sketcher_jax.data.corpora import (
-    CorpusReader,
-    TextSampleBuilder,
-    build_corpus,
-    build_stage1_corpus,
-    ensure_corpus,
-    reasoning_dataset,
-    stage1_samples,
-    stage_dataset,
-    text_dataset,
-)
-from sketcher_jax.data.episodes import (
-    Annotation,
-    DatasetError,
-    DatasetNotFoundError,
-    Episode,
-    EpisodeReader,
-    Subtask,
-    read_info,
-    write_dataset,
-)
-from sketcher_jax.data.llava import LlavaFormatError, TextSample, llava_samples, read_llava
-from sketcher_jax.data.normalize import DimStats, NormStats, compute_stats, normalize, unnormalize
-from sketcher_jax.data.pipeline import (
-    PipelineConfig,
-    device_put,
-    make_dataset,
-    measure_throughput,
-    mode_balanced,
-)
-from sketcher_jax.data.rlds import (
-    LIBERO,
-    SKETCHER,
-    RLDSMapping,
-    RLDSMappingError,
-    RLDSReader,
-    write_rlds,
-)
-from sketcher_jax.data.samples import SampleBuilder, SampleConfig, model_batch, sample_refs, sketch_arrays
+Names are loaded on first use (PEP 562), so that `python -m sketcher_jax.data.<module>` CLIs run
+without the package having imported their module first, and `import sketcher_jax.data` stays cheap.
+"""
 
-__all__ = [
-    "Annotation",
-    "CorpusReader",
-    "DatasetError",
-    "DatasetNotFoundError",
-    "DimStats",
-    "Episode",
-    "EpisodeReader",
-    "GripperConfig",
-    "LIBERO",
-    "LlavaFormatError",
-    "NormStats",
-    "ObjectInfo",
-    "PipelineConfig",
-    "RLDSMapping",
-    "RLDSMappingError",
-    "RLDSReader",
-    "SKETCHER",
-    "SampleBuilder",
-    "SampleConfig",
-    "SketchComparison",
-    "Subtask",
-    "TextSample",
-    "TextSampleBuilder",
-    "annotate",
-    "build_corpus",
-    "build_stage1_corpus",
-    "compare_annotations",
-    "compare_sketches",
-    "compute_stats",
-    "device_put",
-    "ensure_corpus",
-    "llava_samples",
-    "make_dataset",
-    "measure_throughput",
-    "mode_balanced",
-    "model_batch",
-    "normalize",
-    "read_info",
-    "read_llava",
-    "reasoning_dataset",
-    "sample_refs",
-    "segment_by_gripper",
-    "sketch_arrays",
-    "stage1_samples",
-    "stage_dataset",
-    "text_dataset",
-    "unnormalize",
-    "write_dataset",
-    "write_rlds",
-]
+import importlib
+
+_EXPORTS = {
+    "Annotation": "episodes",
+    "CorpusReader": "corpora",
+    "DatasetError": "episodes",
+    "DatasetNotFoundError": "episodes",
+    "DimStats": "normalize",
+    "Episode": "episodes",
+    "EpisodeReader": "episodes",
+    "GripperConfig": "annotate",
+    "LIBERO": "rlds",
+    "LlavaFormatError": "llava",
+    "NormStats": "normalize",
+    "ObjectInfo": "annotate",
+    "PipelineConfig": "pipeline",
+    "RLDSMapping": "rlds",
+    "RLDSMappingError": "rlds",
+    "RLDSReader": "rlds",
+    "SKETCHER": "rlds",
+    "SampleBuilder": "samples",
+    "SampleConfig": "samples",
+    "SketchComparison": "annotate",
+    "Subtask": "episodes",
+    "TextSample": "llava",
+    "TextSampleBuilder": "corpora",
+    "annotate": "annotate",
+    "build_corpus": "corpora",
+    "build_stage1_corpus": "corpora",
+    "compare_annotations": "annotate",
+    "compare_sketches": "annotate",
+    "compute_stats": "normalize",
+    "device_put": "pipeline",
+    "ensure_corpus": "corpora",
+    "llava_samples": "llava",
+    "make_dataset": "pipeline",
+    "measure_throughput": "pipeline",
+    "mode_balanced": "pipeline",
+    "model_batch": "samples",
+    "normalize": "normalize",
+    "read_info": "episodes",
+    "read_llava": "llava",
+    "reasoning_dataset": "corpora",
+    "sample_refs": "samples",
+    "segment_by_gripper": "annotate",
+    "sketch_arrays": "samples",
+    "stage1_samples": "corpora",
+    "stage_dataset": "corpora",
+    "text_dataset": "corpora",
+    "unnormalize": "normalize",
+    "write_dataset": "episodes",
+    "write_rlds": "rlds",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f"sketcher_jax.data.{_EXPORTS[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'sketcher_jax.data' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

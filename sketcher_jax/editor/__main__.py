@@ -28,14 +28,7 @@ def main(argv=None) -> int:
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    try:
-        EditorServer(app, args.host, args.port, api_key=args.api_key).run()
-    except KeyboardInterrupt:
-        pass
-    except OSError as e:
-        print(f"error: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
-        return 1
-    return 0
+    return EditorServer(app, args.host, args.port, api_key=args.api_key).run_cli(args.host, args.port)
 
 
 if __name__ == "__main__":

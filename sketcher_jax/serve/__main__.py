@@ -109,14 +109,7 @@ def main(argv=None) -> int:
         logging.warning(
             "listening on %s without an API key: anyone who can reach it can drive the policy", args.host
         )
-    try:
-        server.run()
-    except KeyboardInterrupt:
-        pass
-    except OSError as e:
-        print(f"error: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
-        return 1
-    return 0
+    return server.run_cli(args.host, args.port)
 
 
 if __name__ == "__main__":

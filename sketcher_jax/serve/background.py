@@ -4,17 +4,19 @@ that are not websockets (health, pages, errors)."""
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import http
+import sys
 import threading
 
 from websockets.datastructures import Headers
 from websockets.http11 import Response
 
 
-class BackgroundServer:
-    """Mixin. A subclass's `async serve_async()` calls `self._listening()` first, then, once its
-    socket is bound, sets `self._ready` and awaits `self._stop.wait()`."""
+class BackgroundServer(abc.ABC):
+    """Base of both servers. A subclass's `async serve_async()` calls `self._listening()` first, then,
+    once its socket is bound, sets `self._ready` and awaits `self._stop.wait()`."""
 
     thread_name = "server"
 
@@ -29,8 +31,25 @@ class BackgroundServer:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         return self._loop
 
-    async def serve_async(self) -> None:  # pragma: no cover - subclasses define it
-        raise NotImplementedError
+    @abc.abstractmethod
+    async def serve_async(self) -> None:
+        """Binds, sets `_ready`, serves until `_stop` is set."""
+
+    @abc.abstractmethod
+    def run(self) -> None:
+        """Serves in the foreground until interrupted."""
+
+    def run_cli(self, host: str, port: int) -> int:
+        """`run()` for a command line: Ctrl-C ends it cleanly (0); a port that cannot be bound is a
+        one-line error (1)."""
+        try:
+            self.run()
+        except KeyboardInterrupt:
+            pass
+        except OSError as e:
+            print(f"error: cannot listen on {host}:{port}: {e}", file=sys.stderr)
+            return 1
+        return 0
 
     def start(self, timeout: float = 30.0):
         """Serves on a daemon thread; returns self once listening (raises what the server failed with)."""

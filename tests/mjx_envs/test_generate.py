@@ -88,25 +88,34 @@ def test_boundaries_and_sketch_match_the_env(episodes):
         assert sub[succ[b]] == env.task.num_subtasks
 
 
-def test_multi_subtask_annotation_from_subtask_index():
-    """Two subtasks (stack_blocks, host side only, nothing compiled): starts at the index changes, steps
-    after success go to the last subtask, temporal reasoning names the completed subtask."""
-    env = mjx_envs.make("stack_blocks", image_width=SIZE, image_height=SIZE)
-    T, sub = 9, np.array([0, 0, 0, 1, 1, 1, 2, 2, 2])
-    rec = {
+def _record(sub: np.ndarray, obj: int) -> dict:
+    """A one-env chunk record ([1, T, ...], as `generate.rollout_fns` records) with blank images, the
+    given subtask index per step, and a fixed ground-truth sketch for object `obj`."""
+    T = len(sub)
+    return {
         "base_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
         "wrist_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
         "state": np.zeros((1, T, PROPRIO_DIM), np.float32),
         "action": np.zeros((1, T, ACTION_DIM), np.float32),
         "subtask": sub[None],
-        "obj": np.full((1, T), 1),
+        "obj": np.full((1, T), obj),
         "gt_bbox": np.tile([4.2, 5.5, 9.7, 12.1], (1, T, 1)),
         "gt_point": np.tile([7.0, 8.4], (1, T, 1)),
         "gt_star": np.tile([20.6, 3.0], (1, T, 1)),
         "gt_arrow": np.tile([7.0, 8.4, 20.6, 3.0], (1, T, 1)),
         "gt_rotation": np.zeros((1, T), np.int32),
         "gt_visible": np.ones((1, T), bool),
+        "disturbed": np.zeros((1, T), bool),
     }
+
+
+def test_multi_subtask_annotation_from_subtask_index():
+    """Two subtasks (stack_blocks, host side only, nothing compiled): starts at the index changes, steps
+    after success go to the last subtask, temporal reasoning names the completed subtask."""
+    env = mjx_envs.make("stack_blocks", image_width=SIZE, image_height=SIZE)
+    T, sub = 9, np.array([0, 0, 0, 1, 1, 1, 2, 2, 2])
+    rec = _record(sub, obj=1)
+    del rec["disturbed"]  # records from before disturbances existed still build
     tvars = {"objs": np.array([0, 1, 2]), "perm": np.arange(4)}
     ep = generate._build_episode(env, rec, 0, T, tvars, np.random.default_rng(0))
     (a, b) = ep.annotation.subtasks
@@ -220,21 +229,7 @@ def test_episode_with_fewer_active_subtasks():
     env = mjx_envs.make("tidy_table", image_width=SIZE, image_height=SIZE)
     T = 14
     sub = np.array([0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 10, 10])
-    rec = {
-        "base_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
-        "wrist_rgb": np.zeros((1, T, SIZE, SIZE, 3), np.uint8),
-        "state": np.zeros((1, T, PROPRIO_DIM), np.float32),
-        "action": np.zeros((1, T, ACTION_DIM), np.float32),
-        "subtask": sub[None],
-        "obj": np.full((1, T), 2),
-        "gt_bbox": np.tile([4.2, 5.5, 9.7, 12.1], (1, T, 1)),
-        "gt_point": np.tile([7.0, 8.4], (1, T, 1)),
-        "gt_star": np.tile([20.6, 3.0], (1, T, 1)),
-        "gt_arrow": np.tile([7.0, 8.4, 20.6, 3.0], (1, T, 1)),
-        "gt_rotation": np.zeros((1, T), np.int32),
-        "gt_visible": np.ones((1, T), bool),
-        "disturbed": np.zeros((1, T), bool),
-    }
+    rec = _record(sub, obj=2)
     tvars = {"objs": np.array([2, 0, 3, 1, 4]), "perm": np.array([2, 0, 3, 1, 4]), "num": np.array(3)}
     ep = generate._build_episode(env, rec, 0, T, tvars, np.random.default_rng(0))
     subs = ep.annotation.subtasks
