@@ -2,69 +2,119 @@
 grain pipeline (mode-balanced reasoning/action sampling), stage corpora and the external readers
 (RLDS/TFDS episodes, LLaVA-JSON conversations).
 
-Names are loaded on first use (PEP 562), so that `python -m sketcher_jax.data.<module>` CLIs run
-without the package having imported their module first, and `import sketcher_jax.data` stays cheap.
+The names of the TFDS-backed modules (corpora, llava, rlds) load on first use (PEP 562), so that their
+`python -m sketcher_jax.data.<module>` CLIs run without the package having imported them first, and
+`import sketcher_jax.data` does not pull in tensorflow_datasets.
 """
 
 import importlib
 
-_EXPORTS = {
-    "Annotation": "episodes",
+from sketcher_jax.data.annotate import (
+    GripperConfig,
+    ObjectInfo,
+    SketchComparison,
+    annotate,
+    compare_annotations,
+    compare_sketches,
+    segment_by_gripper,
+)
+from sketcher_jax.data.episodes import (
+    Annotation,
+    DatasetError,
+    DatasetNotFoundError,
+    Episode,
+    EpisodeReader,
+    Subtask,
+    read_info,
+    write_dataset,
+)
+from sketcher_jax.data.normalize import DimStats, NormStats, compute_stats, normalize, unnormalize
+from sketcher_jax.data.pipeline import (
+    PipelineConfig,
+    device_put,
+    make_dataset,
+    measure_throughput,
+    mode_balanced,
+)
+from sketcher_jax.data.samples import SampleBuilder, SampleConfig, model_batch, sample_refs, sketch_arrays
+
+_LAZY = {
     "CorpusReader": "corpora",
-    "DatasetError": "episodes",
-    "DatasetNotFoundError": "episodes",
-    "DimStats": "normalize",
-    "Episode": "episodes",
-    "EpisodeReader": "episodes",
-    "GripperConfig": "annotate",
-    "LIBERO": "rlds",
+    "TextSampleBuilder": "corpora",
+    "build_corpus": "corpora",
+    "build_stage1_corpus": "corpora",
+    "ensure_corpus": "corpora",
+    "reasoning_dataset": "corpora",
+    "stage1_samples": "corpora",
+    "stage_dataset": "corpora",
+    "text_dataset": "corpora",
     "LlavaFormatError": "llava",
-    "NormStats": "normalize",
-    "ObjectInfo": "annotate",
-    "PipelineConfig": "pipeline",
+    "TextSample": "llava",
+    "llava_samples": "llava",
+    "read_llava": "llava",
+    "LIBERO": "rlds",
     "RLDSMapping": "rlds",
     "RLDSMappingError": "rlds",
     "RLDSReader": "rlds",
     "SKETCHER": "rlds",
-    "SampleBuilder": "samples",
-    "SampleConfig": "samples",
-    "SketchComparison": "annotate",
-    "Subtask": "episodes",
-    "TextSample": "llava",
-    "TextSampleBuilder": "corpora",
-    "annotate": "annotate",
-    "build_corpus": "corpora",
-    "build_stage1_corpus": "corpora",
-    "compare_annotations": "annotate",
-    "compare_sketches": "annotate",
-    "compute_stats": "normalize",
-    "device_put": "pipeline",
-    "ensure_corpus": "corpora",
-    "llava_samples": "llava",
-    "make_dataset": "pipeline",
-    "measure_throughput": "pipeline",
-    "mode_balanced": "pipeline",
-    "model_batch": "samples",
-    "normalize": "normalize",
-    "read_info": "episodes",
-    "read_llava": "llava",
-    "reasoning_dataset": "corpora",
-    "sample_refs": "samples",
-    "segment_by_gripper": "annotate",
-    "sketch_arrays": "samples",
-    "stage1_samples": "corpora",
-    "stage_dataset": "corpora",
-    "text_dataset": "corpora",
-    "unnormalize": "normalize",
-    "write_dataset": "episodes",
     "write_rlds": "rlds",
 }
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "Annotation",
+    "CorpusReader",
+    "DatasetError",
+    "DatasetNotFoundError",
+    "DimStats",
+    "Episode",
+    "EpisodeReader",
+    "GripperConfig",
+    "LIBERO",
+    "LlavaFormatError",
+    "NormStats",
+    "ObjectInfo",
+    "PipelineConfig",
+    "RLDSMapping",
+    "RLDSMappingError",
+    "RLDSReader",
+    "SKETCHER",
+    "SampleBuilder",
+    "SampleConfig",
+    "SketchComparison",
+    "Subtask",
+    "TextSample",
+    "TextSampleBuilder",
+    "annotate",
+    "build_corpus",
+    "build_stage1_corpus",
+    "compare_annotations",
+    "compare_sketches",
+    "compute_stats",
+    "device_put",
+    "ensure_corpus",
+    "llava_samples",
+    "make_dataset",
+    "measure_throughput",
+    "mode_balanced",
+    "model_batch",
+    "normalize",
+    "read_info",
+    "read_llava",
+    "reasoning_dataset",
+    "sample_refs",
+    "segment_by_gripper",
+    "sketch_arrays",
+    "stage1_samples",
+    "stage_dataset",
+    "text_dataset",
+    "unnormalize",
+    "write_dataset",
+    "write_rlds",
+]
 
 
 def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"sketcher_jax.data.{_EXPORTS[name]}"), name)
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"sketcher_jax.data.{_LAZY[name]}"), name)
         globals()[name] = value
         return value
     raise AttributeError(f"module 'sketcher_jax.data' has no attribute {name!r}")
