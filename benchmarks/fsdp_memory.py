@@ -68,7 +68,7 @@ def main() -> None:
     )
     state_sh = jax.tree.map(lambda x: x.sharding, state)
     step = jax.jit(
-        make_train_step(model, tx, StepConfig()),
+        make_train_step(model, tx, StepConfig(frozen=tuple(cfg.optimizer.frozen))),
         in_shardings=(state_sh, batch_sh, None),
         out_shardings=(state_sh, None),
         donate_argnums=0,

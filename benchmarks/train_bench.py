@@ -69,7 +69,9 @@ def bench(variant: str, micros: list[int], global_batch: int, text_len: int, ite
         )
         model = SketcherModel(mcfg)
         tx, _ = make_optimizer(cfg, total_steps=1000)
-        step = jax.jit(make_train_step(model, tx, StepConfig()), donate_argnums=0)
+        step = jax.jit(
+            make_train_step(model, tx, StepConfig(frozen=tuple(cfg.optimizer.frozen))), donate_argnums=0
+        )
         params = jax.jit(model.init)(jax.random.key(0))
         state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=jax.jit(tx.init)(params))
         raw = raw_batch(model, m, text_len)

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import ml_collections
 
-VARIANTS = ("pi0", "small", "tiny")
+VARIANTS = ("pi0", "small", "mini", "tiny")
+# Variants trained from random initialisation (no pretrained checkpoint exists for their sizes).
+FROM_SCRATCH = ("small", "mini", "tiny")
 # Optimiser groups: which parameters each learning rate applies to (see train/optimizer.py).
 GROUPS = ("vision", "llm", "expert")
 
@@ -22,7 +24,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.variant = variant
     c.stage = 3
     c.seed = 0
-    c.num_train_steps = {"pi0": 1000, "small": 2000, "tiny": 400}[variant]
+    c.num_train_steps = {"pi0": 1000, "small": 2000, "mini": 3000, "tiny": 400}[variant]
     c.num_epochs = 0  # > 0: derive num_train_steps from the dataset size (stage 3 uses 20)
     c.init_from = ""  # params-only export of the previous stage (or an imported pi0 checkpoint)
     c.tokenizer = ""  # SentencePiece model file; empty: the built-in tokenizer
@@ -30,7 +32,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
 
     c.model = ml_collections.ConfigDict()
     c.model.variant = variant  # sketcher_jax.models.VARIANTS
-    c.model.dtype = "bfloat16" if variant != "tiny" else "float32"
+    c.model.dtype = "bfloat16" if variant in ("pi0", "small") else "float32"
     c.model.param_dtype = "float32"
     c.model.remat = "full" if variant == "pi0" else "none"
     c.model.attention = "auto"
@@ -40,21 +42,39 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.path = ""  # empty: the built-in MJX suite, generated into `cache_dir` on first use
     c.data.cache_dir = "~/.cache/sketcher_jax/datasets"
     c.data.tasks = ("stack_blocks", "place_a2b_left", "place_a2b_right")
-    c.data.episodes_per_task = {"pi0": 200, "small": 200, "tiny": 8}[variant]
-    c.data.max_len = {"pi0": 1280, "small": 768, "tiny": 448}[variant]  # total sequence incl. images
+    c.data.episodes_per_task = {"pi0": 200, "small": 200, "mini": 200, "tiny": 8}[variant]
+    # Total sequence (images + text + action tokens); small / mini: 3 x 64 image tokens + the reasoning.
+    c.data.max_len = {"pi0": 1280, "small": 640, "mini": 640, "tiny": 448}[variant]
     c.data.num_workers = 0
+    c.data.episode_cache = 256  # decoded episodes kept per process (samples are drawn across episodes)
     c.data.mode_balanced = True
     c.data.corpora = ()  # stage 1: extra corpus dirs or LLaVA .json/.jsonl files (images relative to it)
+    # What the policy sees and predicts (sketcher_jax.data.transforms; stored with the export).
+    c.data.state_dims = 6  # leading proprio dims fed to the model (x, y, z, yaw, fingers; no velocities)
+    c.data.delta_action_dims = 4  # x, y, z, yaw targets relative to the current pose (gripper absolute)
+    # Ablation rows (train.experiment): what the training targets and renders contain.
+    c.data.sketch_primitives = ()  # empty: all; else the kept subset of ("box", "keypoint", "arrow")
+    c.data.spatial_reasoning = True  # False: the sketch JSON follows the temporal reasoning directly
+    c.data.sketch_image = True  # False: the sketch image slot is masked (w/o Visual Sketch)
+    c.data.reasoning = True  # False: pi0-style baseline (action samples only: no subtask, no sketch)
+    c.data.task_level_sketch = False  # True: every subtask acts on the episode's first sketch
 
-    c.batch_size = {"pi0": 32, "small": 32, "tiny": 8}[variant]  # global batch
-    c.grad_accumulation = {"pi0": 2, "small": 1, "tiny": 1}[variant]
+    c.batch_size = {"pi0": 32, "small": 32, "mini": 16, "tiny": 8}[variant]  # global batch
+    c.grad_accumulation = {"pi0": 2, "small": 1, "mini": 1, "tiny": 1}[variant]
 
     c.optimizer = ml_collections.ConfigDict()
-    c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-6, "llm": 1e-5, "expert": 1e-4})
-    if variant == "tiny":  # trained from scratch in the quickstart: the paper's fine-tuning LRs are too low
-        c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-4, "llm": 1e-3, "expert": 1e-3})
-    c.optimizer.frozen = ("vision",)  # groups that get no update and no optimiser state
-    c.optimizer.schedule = "constant"  # "constant" (with warmup) or "cosine"
+    if variant in FROM_SCRATCH:
+        # Random init: every tower trains, at from-scratch learning rates, warmup then cosine decay.
+        lr = {"small": 3e-4, "mini": 1e-3, "tiny": 1e-3}[variant]
+        c.optimizer.lr = ml_collections.ConfigDict({"vision": lr, "llm": lr, "expert": lr})
+        c.optimizer.frozen = ()
+        c.optimizer.schedule = "cosine"
+    else:
+        # The paper's fine-tuning recipe, for pretrained weights (`init_from`): ViT frozen, LLM 1e-5,
+        # expert 1e-4, constant after warmup.
+        c.optimizer.lr = ml_collections.ConfigDict({"vision": 1e-6, "llm": 1e-5, "expert": 1e-4})
+        c.optimizer.frozen = ("vision",)  # groups that get no update and no optimiser state
+        c.optimizer.schedule = "constant"  # "constant" (with warmup) or "cosine"
     c.optimizer.warmup_fraction = 0.05
     c.optimizer.weight_decay = 0.05
     c.optimizer.b1 = 0.9
@@ -88,7 +108,8 @@ def reasoning_only(
     """Stages 1 and 2: text targets only (no action loss, expert frozen, no sketch augmentation),
     cosine schedule with 3 % warmup."""
     c.data.mode_balanced = False
-    c.optimizer.lr.vision, c.optimizer.lr.llm = vision_lr, llm_lr
+    if c.variant not in FROM_SCRATCH:  # from-scratch variants keep their from-scratch rates
+        c.optimizer.lr.vision, c.optimizer.lr.llm = vision_lr, llm_lr
     c.optimizer.frozen = ("expert",)
     c.optimizer.schedule = "cosine"
     c.optimizer.warmup_fraction = 0.03

@@ -2,7 +2,7 @@
 
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
     python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
-        [--hitl oracle] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N]
+        [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N]
 
 N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
 With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
@@ -13,17 +13,31 @@ fallbacks, mode switches, HITL corrections, the time split (prefill / reasoning 
 rendering / host) and `success_per_second` (success rate / wall seconds of an episode, the paper's
 SR-per-time view). `--video DIR` writes MP4s of the first `--video-envs` envs with the current
 sketch and subtask overlaid. `evaluate_agent` is also what training calls for in-training evaluation.
+
+Held-out layouts: evaluation env keys come from their own stream (`eval_keys`: the seed folded with
+`EVAL_STREAM`, then split), while training episodes use `generate._episode_keys` (the seed folded with
+the task's crc32, then the episode index), so an evaluation never replays a training layout, whatever
+the two seeds (tests/mjx_envs/test_protocol.py checks keys and reset layouts).
+
+Failure attribution (agent only): every failed episode gets the first cause, in time, among
+`CAUSES` (see `attribute_failure`): the agent's counters and memory are read after each control step
+and compared with the ground truth of that step; metrics hold `failure_causes` (per episode, None for
+a success) and `failures` ({cause: count}).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
 import sys
 import time
+import zlib
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +47,7 @@ import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
 from mjx_envs.env import ACTION_DIM
 from mjx_envs.video import VideoWriter, frame
-from sketcher_jax.sketch import SketchError
+from sketcher_jax.sketch import Sketch, SketchError, box_iou
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -86,9 +100,20 @@ def batched_env_fns(env):
     return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(observe)), jax.jit(jax.vmap(env.step))
 
 
+# Folded into the seed before evaluation keys are split off: a key stream of its own, disjoint from the
+# training episodes' (`generate._episode_keys` folds in the task name's crc32 instead).
+EVAL_STREAM = zlib.crc32(b"mjx_envs.evaluate:held-out") & 0x7FFFFFFF
+
+
+def eval_keys(seed: int, num_envs: int) -> jax.Array:
+    """u32[num_envs, 2] env keys of evaluation episodes 0 .. num_envs - 1 (the same for every task and
+    policy, so all rows of a comparison see the same layouts; held out from training, see above)."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM), num_envs)
+
+
 def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
     """Env keys padded to whole chunks (the last chunk repeats the last key) and the chunk size."""
-    rngs = jax.random.split(jax.random.PRNGKey(seed), num_envs)
+    rngs = eval_keys(seed, num_envs)
     chunk = max(1, min(chunk, num_envs))
     n = -(-num_envs // chunk) * chunk
     return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
@@ -231,6 +256,156 @@ def _record(env, writer: VideoWriter, state, ego, gt, agent, status: str) -> Non
         writer.add(i, frame(ego[i], sketch, caption, mode))
 
 
+# -- failure attribution -----------------------------------------------------------------------------------
+
+# Causes of a failed episode, in the order that breaks ties between causes found at the same step.
+CAUSES = ("parse_failure", "wrong_subtask", "sketch_off_target", "gate_stuck", "action")
+BOX_IOU_MIN = 0.5  # a sketch's first box is on target with IoU >= this against the ground-truth box
+POINT_TOLERANCE = 0.08  # grasp point, goal star and arrow ends: on target within this share of the width
+
+
+@dataclasses.dataclass(frozen=True)
+class StepRecord:
+    """What attribution reads of one env at one control step, after the agent's decisions.
+
+    Attributes:
+      subtask: the env's ground-truth subtask index at the step (`state.info['subtask']`).
+      reasoned: the agent made a reasoning call (parsed or not).
+      fell_back: a reasoning call had every attempt fail to parse / validate (the agent kept its
+        previous sketch and subtask).
+      acted: the gate chose <BOA> on its own (an action forced after too many reasonings does not count).
+      subtask_ok: after an accepted reasoning: the agent's subtask text is the ground truth's.
+      sketch_ok: after an accepted reasoning: `sketch_on_target` (None: no usable ground truth).
+    """
+
+    subtask: int
+    reasoned: bool = False
+    fell_back: bool = False
+    acted: bool = False
+    subtask_ok: bool | None = None
+    sketch_ok: bool | None = None
+
+
+def attribute_failure(steps: Sequence[StepRecord], *, reasoning: bool = True) -> str:
+    """The first cause (one of `CAUSES`) of a failed episode from its per-step records.
+
+    Each cause is found at a step: parse_failure where a reasoning fell back, wrong_subtask /
+    sketch_off_target where an accepted reasoning's subtask text / sketch misses the ground truth,
+    gate_stuck where a subtask started (step 0 or the GT index went up) and the agent never made a
+    reasoning call from there to the end, or at step 0 when the gate never chose to act. The earliest
+    wins (ties in `CAUSES` order); none found: "action" (the episode failed in acting on a good plan).
+    `reasoning=False` (a policy trained without reasoning) does not expect reasoning calls.
+    """
+    found = []
+    last_call = max((t for t, s in enumerate(steps) if s.reasoned), default=-1)
+    for t, s in enumerate(steps):
+        if s.fell_back:
+            found.append((t, "parse_failure"))
+        if s.subtask_ok is False:
+            found.append((t, "wrong_subtask"))
+        if s.sketch_ok is False:
+            found.append((t, "sketch_off_target"))
+        starts = t == 0 or s.subtask > steps[t - 1].subtask
+        if reasoning and starts and last_call < t:
+            found.append((t, "gate_stuck"))
+    if steps and not any(s.acted for s in steps):
+        found.append((0, "gate_stuck"))
+    if not found:
+        return "action"
+    return min(found, key=lambda f: (f[0], CAUSES.index(f[1])))[1]
+
+
+def sketch_on_target(sketch: Sketch | None, gt: Sketch | None, width: int) -> bool | None:
+    """Whether `sketch` marks the ground truth's target and goal: its first box has IoU >= `BOX_IOU_MIN`
+    with the GT box, its first point / star / arrow ends lie within `POINT_TOLERANCE * width` px of the
+    GT grasp point / goal star / arrow ends. Kinds the sketch lacks are not judged (ablation rows drop
+    some); a sketch with none of them is off target. None without a ground truth to compare with."""
+    if gt is None or not gt.boxes:
+        return None
+    if sketch is None:
+        return False
+    tol = POINT_TOLERANCE * width
+    near = lambda a, b: math.dist(a, b) <= tol  # noqa: E731
+    checks = []
+    if sketch.boxes:
+        checks.append(box_iou(sketch.boxes[0], gt.boxes[0]) >= BOX_IOU_MIN)
+    if sketch.points and gt.points:
+        checks.append(near(sketch.points[0], gt.points[0]))
+    if sketch.star_points and gt.star_points:
+        checks.append(near(sketch.star_points[0], gt.star_points[0]))
+    if sketch.arrows and gt.arrows:
+        (a, g) = sketch.arrows[0], gt.arrows[0]
+        checks.append(near(a[:2], g[:2]) and near(a[2:], g[2:]))
+    return bool(checks) and all(checks)
+
+
+def same_subtask(text: str | None, gt: str) -> bool:
+    """Subtask texts match up to case, spacing and a final full stop."""
+    norm = lambda t: " ".join(t.lower().split()).rstrip(".")  # noqa: E731
+    return text is not None and norm(text) == norm(gt)
+
+
+def failure_breakdown(causes: Sequence[str | None]) -> dict[str, int]:
+    """{cause: number of failed episodes} over `CAUSES` (zeros included); None (a success) is skipped."""
+    return {c: sum(x == c for x in causes) for c in CAUSES}
+
+
+class _EpisodeLog:
+    """The `StepRecord`s of one chunk's envs: the agent's counters are read before and after every
+    `act` call, its memory after, and compared with that step's ground truth."""
+
+    WATCHED = ("decisions", "reasoning_calls", "fallbacks", "forced_actions")
+
+    def __init__(self, env, tvars: dict, chunk: int):
+        self.env = env
+        self.tvars = [{k: v[b] for k, v in tvars.items()} for b in range(chunk)]
+        self.records: list[list[StepRecord]] = [[] for _ in range(chunk)]
+        self._texts: dict[tuple[int, int], str] = {}
+        self._before: dict[str, np.ndarray] = {}
+
+    def gt_subtask(self, b: int, k: int) -> str:
+        """Env b's ground-truth text of subtask k (memoised: asked for at every step)."""
+        if (b, k) not in self._texts:
+            self._texts[b, k] = self.env.subtask_text(self.tvars[b], k)
+        return self._texts[b, k]
+
+    def before(self, agent) -> None:
+        self._before = {k: agent.counts[k].copy() for k in self.WATCHED}
+
+    def after(self, agent, gt: dict, running: np.ndarray) -> None:
+        """Appends a record for every env still `running` (bool[chunk]) at this step."""
+        d = {k: agent.counts[k] - self._before[k] for k in self.WATCHED}
+        width = self.env.config.image_width
+        for b in np.flatnonzero(running):
+            k, m = int(gt["subtask"][b]), agent.memory[b]
+            judged = d["reasoning_calls"][b] > d["fallbacks"][b]  # a reasoning was accepted
+            gt_sketch = _gt_sketch(self.env, gt, b) if judged else None
+            self.records[b].append(
+                StepRecord(
+                    subtask=k,
+                    reasoned=bool(d["reasoning_calls"][b]),
+                    fell_back=bool(d["fallbacks"][b]),
+                    acted=bool(d["decisions"][b] - d["reasoning_calls"][b] - d["forced_actions"][b] > 0),
+                    subtask_ok=same_subtask(m.subtask, self.gt_subtask(b, k)) if judged else None,
+                    sketch_ok=sketch_on_target(m.sketch, gt_sketch, width) if judged else None,
+                )
+            )
+
+
+class GroundTruthSketcher:
+    """`on_sketch` callback of the ground-truth upper bound: every reasoning's sketch and subtask text
+    become the ground truth of the env's current subtask (observation['gt_sketch'] and ['gt_subtask'],
+    which `evaluate_agent` passes with any `hitl`); without a usable GT sketch the proposal's stays."""
+
+    def __call__(
+        self, env_index: int, observation: Mapping[str, Any], proposed: Sketch
+    ) -> tuple[Sketch | None, str]:
+        for key in ("gt_sketch", "gt_subtask"):
+            if key not in observation:
+                raise KeyError(f"env {env_index}: the ground-truth sketcher needs observation[{key!r}]")
+        return observation["gt_sketch"], observation["gt_subtask"]
+
+
 # -- the Action-Sketcher agent ----------------------------------------------------------------------------
 
 
@@ -251,9 +426,11 @@ def evaluate_agent(
     """Closed-loop evaluation of a `sketcher_jax.agent.Policy` (see the module docstring).
 
     `env` must render at the policy's image size (`mjx_envs.make(task, image_width=S, image_height=S)`);
-    `hitl` is an `on_sketch` callback (e.g. `OracleCorrector()`); it receives the ground-truth sketch of
-    the env's current subtask as observation['gt_sketch']. Episodes stop early once every env of a
-    chunk succeeded or failed.
+    `hitl` is an `on_sketch` callback (e.g. `OracleCorrector()`, `GroundTruthSketcher()`); it receives
+    the ground truth of the env's current subtask as observation['gt_sketch'] (None where the target is
+    not visible) and observation['gt_subtask'] (its text). Episodes stop early once every env of a chunk
+    succeeded or failed. Every failed episode gets a cause (`attribute_failure`; a policy trained without
+    reasoning, `policy.ablation.reasoning` False, is not expected to reason).
     """
     from sketcher_jax.agent import COUNTERS, TIMERS, AgentConfig, SketchAgent
 
@@ -270,7 +447,7 @@ def evaluate_agent(
     agent = SketchAgent(policy, config, action_dim=ACTION_DIM, on_sketch=hitl)
     writer = VideoWriter(video, env.task.name, min(video_envs, chunk), 1.0 / env.dt) if video else None
     bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
-    finals, counts, steps_run = [], {k: [] for k in COUNTERS}, []
+    finals, counts, steps_run, causes = [], {k: [] for k in COUNTERS}, [], []
     timers = dict.fromkeys((*TIMERS, "render_s", "physics_s"), 0.0)
     compile_s, wall_s = 0.0, 0.0
     key = jax.random.PRNGKey(seed + 1)
@@ -285,6 +462,7 @@ def evaluate_agent(
         ]
         key, sub = jax.random.split(key)
         agent.reset(instructions, sub)
+        episodes = _EpisodeLog(env, tvars, chunk)
         local = {"render_s": 0.0, "physics_s": 0.0}
         ran = max_steps
         for t in range(max_steps):
@@ -297,8 +475,18 @@ def evaluate_agent(
             if finished.all():
                 ran = t
                 break
-            extras = [{"gt_sketch": _gt_sketch(env, gt, b)} for b in range(chunk)] if hitl else None
+            extras = None
+            if hitl is not None:
+                extras = [
+                    {
+                        "gt_sketch": _gt_sketch(env, gt, b),
+                        "gt_subtask": episodes.gt_subtask(b, int(gt["subtask"][b])),
+                    }
+                    for b in range(chunk)
+                ]
+            episodes.before(agent)
             actions = agent.act(ego, wrist, proprio, extras)
+            episodes.after(agent, gt, ~finished)
             if writer is not None and c == 0:  # the view the agent acted on, with its sketch
                 _record(env, writer, state, ego, gt, agent, f"step {t + 1}")
             t2 = time.perf_counter()
@@ -322,6 +510,10 @@ def evaluate_agent(
         for k in COUNTERS:
             counts[k].append(agent.counts[k])
         finals.append(_final(env, state))
+        causes += [
+            None if ok else attribute_failure(rec, reasoning=policy.ablation.reasoning)
+            for ok, rec in zip(finals[-1]["success"], episodes.records)
+        ]
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -344,6 +536,9 @@ def evaluate_agent(
         steps_run=steps_run,
         time_split_s=timers,
         episode_wall_s=episode_s,
+        failure_causes=causes[:num_envs],
+        failures=failure_breakdown(causes[:num_envs]),
+        attribution={"box_iou_min": BOX_IOU_MIN, "point_tolerance_px": POINT_TOLERANCE * S},
     )
     out["success_per_second"] = out["success_rate"] / max(episode_s, 1e-9)
     out["reasoning_calls_per_episode"] = float(per_env["reasoning_calls"].mean())
@@ -352,6 +547,8 @@ def evaluate_agent(
         out[k] = int(per_env[k].sum())
     out["hitl_corrections"] = int(per_env["hitl_corrections"].sum())
     out["hitl_rejected"] = int(per_env["hitl_rejected"].sum())
+    attempts = int(per_env["reasoning_calls"].sum() + per_env["retries"].sum())
+    out["parse_failure_rate"] = out["parse_failures"] / attempts if attempts else 0.0  # per decode attempt
     out["reasoning_tokens"] = int(per_env["reasoning_tokens"].sum())
     out["reasoning_tokens_per_s"] = out["reasoning_tokens"] / max(timers["reasoning_s"], 1e-9)
     return out
@@ -377,19 +574,31 @@ def main(argv=None) -> int:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--video", default=None, help="directory for MP4s of the first --video-envs envs")
     p.add_argument("--video-envs", type=int, default=4)
-    p.add_argument("--hitl", choices=("oracle",), default=None, help="simulated human sketch correction")
+    p.add_argument(
+        "--hitl",
+        choices=("oracle", "gt"),
+        default=None,
+        help="oracle: simulated human sketch correction; gt: sketch and subtask from the ground truth",
+    )
     p.add_argument("--hitl-tau", type=float, default=0.5, help="oracle: correct when target-box IoU < tau")
     p.add_argument("--ablate", choices=ABLATIONS, default=None)
     p.add_argument("--replan-every", type=int, default=None, help="actions executed per chunk (default H)")
     p.add_argument("--retries", type=int, default=2, help="resampling attempts for a malformed sketch")
+    p.add_argument(
+        "--diagnostics",
+        default=None,
+        metavar="DATASET_DIR",
+        help="held-out episodes: open-loop diagnostics (chunk error, teacher-forced reasoning, swap test)",
+    )
+    p.add_argument("--diagnostics-samples", type=int, default=64, help="samples per diagnostic")
     a = p.parse_args(argv)
     if a.num_envs < 1:
         p.error(f"--num-envs must be >= 1, got {a.num_envs}")
     if a.task not in mjx_envs.TASKS:
         p.error(f"unknown task {a.task!r}; tasks: {', '.join(sorted(mjx_envs.TASKS))}")
     if a.policy == "expert":
-        if a.hitl or a.ablate:
-            p.error("--hitl and --ablate apply to a model policy, not to the expert")
+        if a.hitl or a.ablate or a.diagnostics:
+            p.error("--hitl, --ablate and --diagnostics apply to a model policy, not to the expert")
         env = mjx_envs.make(a.task, disturb_prob=a.disturb)
         steps = a.max_steps or env.max_steps
         metrics = evaluate_expert(
@@ -400,7 +609,14 @@ def main(argv=None) -> int:
 
         if not Path(a.policy).is_dir():
             p.error(f"--policy must be 'expert' or an export directory; {a.policy!r} is neither")
+        if a.diagnostics and not (Path(a.diagnostics) / "dataset_info.json").is_file():
+            p.error(f"--diagnostics must be a dataset directory; {a.diagnostics!r} has no dataset_info.json")
         policy = Policy.load(a.policy)
+        hitl = None
+        if a.hitl == "oracle":
+            hitl = OracleCorrector(a.hitl_tau)
+        elif a.hitl == "gt":
+            hitl = GroundTruthSketcher()
         S = policy.image_size
         env = mjx_envs.make(a.task, image_width=S, image_height=S, disturb_prob=a.disturb)
         steps = a.max_steps or env.max_steps
@@ -411,13 +627,19 @@ def main(argv=None) -> int:
             a.seed,
             steps,
             config=AgentConfig(replan_every=a.replan_every, retries=a.retries, ablate=a.ablate),
-            hitl=OracleCorrector(a.hitl_tau) if a.hitl == "oracle" else None,
+            hitl=hitl,
             chunk=a.chunk,
             progress=not a.no_progress,
             video=a.video,
             video_envs=a.video_envs,
         )
         metrics["policy"] = str(Path(a.policy).absolute())
+        if a.diagnostics:
+            from sketcher_jax.agent import open_loop_report
+
+            metrics["open_loop"] = open_loop_report(
+                policy, a.diagnostics, num_samples=a.diagnostics_samples, seed=a.seed
+            )
     with open(a.out, "w") as f:
         json.dump(metrics, f, indent=2)
     lo, hi = metrics["success_ci95"]
@@ -425,6 +647,10 @@ def main(argv=None) -> int:
         f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
         f"subtasks {[None if x is None else round(x, 3) for x in metrics['subtask_completion']]} -> {a.out}"
     )
+    if "open_loop" in metrics:
+        from sketcher_jax.agent import format_report
+
+        print(format_report(metrics["open_loop"]))
     return 0
 
 

@@ -13,14 +13,17 @@ expert's action and steps the physics. It is compiled once per (task, image size
 for every chunk (Python loop over steps, so a chunk stops as soon as all its envs are finished). Frame t
 holds the observation of state t and the action sent from it. An episode ends `SETTLE_STEPS` frames after
 the first successful state; episodes with a physics failure, without success within `max_steps`, or with
-an unusable ground truth are dropped (and counted). Subtasks come from the env's subtask index (steps
-after success belong to the last subtask); each sketch is the ground truth at its subtask's first step;
-reasoning comes from templates grounded in the object colours and the subtask texts. Tasks whose
-episodes use fewer subtasks than `task.num_subtasks` (tidy_table) are annotated with the ones they use.
+an unusable ground truth (at a subtask start or a scene change) are dropped (and counted). Subtasks come
+from the env's subtask index (steps after success belong to the last subtask); each sketch is the ground
+truth at its subtask's first step; reasoning comes from templates grounded in the object colours and the
+subtask texts. Tasks whose episodes use fewer subtasks than `task.num_subtasks` (tidy_table) are
+annotated with the ones they use.
 
 Disturbances (`--disturb P`, `EnvConfig.disturb_prob`): with probability P an episode has one object
 moved mid-episode (the expert replans); that step is recorded as a scene change of the annotation
-(`Annotation.scene_changes`), which makes it a reasoning sample (re-plan of the running subtask).
+(`Annotation.scene_changes`), which makes it a reasoning sample (re-plan of the running subtask), with
+its own plan (`Annotation.replans`): the ground-truth sketch and reasoning at that step, where the
+moved object now is.
 
 Determinism: episode i of a task depends only on (seed, task, i) (its env key is folded in, its text
 paraphrases come from a numpy generator seeded likewise), so the same seed gives identical arrays.
@@ -58,7 +61,15 @@ from sketcher_jax.data.annotate import (
     region_name,
     scene_list,
 )
-from sketcher_jax.data.episodes import Annotation, DatasetError, Episode, Subtask, read_info, write_dataset
+from sketcher_jax.data.episodes import (
+    Annotation,
+    DatasetError,
+    Episode,
+    Replan,
+    Subtask,
+    read_info,
+    write_dataset,
+)
 from sketcher_jax.sketch import SketchError
 
 log = logging.getLogger(__name__)
@@ -273,27 +284,39 @@ def _build_episode(env, rec: dict, b: int, T: int, tvars: dict, ep_rng) -> Episo
     instruction = env.instruction(tvars, int(ep_rng.integers(1 << 30)))
     texts = [env.subtask_text(tvars, k) for k in range(nsub)]
     ends = [*starts[1:], T]
-    subtasks = []
-    for k, (start, end) in enumerate(zip(starts, ends)):
-        gt = {key[3:]: rec[key][b, start] for key in rec if key.startswith("gt_")}
+
+    def plan(k: int, t: int) -> tuple[str, str, str] | None:
+        """(sketch JSON, temporal, spatial) of subtask k from the ground truth at step t; None if unusable."""
+        gt = {key[3:]: rec[key][b, t] for key in rec if key.startswith("gt_")}
         if not bool(gt["visible"]):
             return None
         try:
             sketch = sketch_gt.to_sketch(env, _integer_pixels(gt)).to_json()
         except SketchError:
             return None
-        temporal, spatial = _reasoning(
-            env, tvars, k, texts, instruction, gt, int(rec["obj"][b, start]), ep_rng
-        )
-        subtasks.append(Subtask(start, end, texts[k], sketch, temporal=temporal, spatial=spatial))
-    moved = np.nonzero(rec["disturbed"][b, :T])[0] if "disturbed" in rec else ()
+        return sketch, *_reasoning(env, tvars, k, texts, instruction, gt, int(rec["obj"][b, t]), ep_rng)
+
+    subtasks, replans = [], []
+    for k, (start, end) in enumerate(zip(starts, ends)):
+        p = plan(k, start)
+        if p is None:
+            return None
+        subtasks.append(Subtask(start, end, texts[k], p[0], temporal=p[1], spatial=p[2]))
+    moved = [int(t) for t in np.nonzero(rec["disturbed"][b, :T])[0]] if "disturbed" in rec else []
+    for t in moved:  # the re-plan at a scene change: where the moved object is now
+        if t in starts:
+            continue  # the subtask's own plan is already the ground truth at t
+        p = plan(max(k for k, s in enumerate(starts) if s <= t), t)
+        if p is None:
+            return None
+        replans.append(Replan(t, *p))
     return Episode(
         base_rgb=rec["base_rgb"][b, :T],
         wrist_rgb=rec["wrist_rgb"][b, :T],
         state=rec["state"][b, :T],
         action=rec["action"][b, :T],
         language_instruction=instruction,
-        annotation=Annotation(subtasks=tuple(subtasks), scene_changes=tuple(int(t) for t in moved)),
+        annotation=Annotation(subtasks=tuple(subtasks), scene_changes=tuple(moved), replans=tuple(replans)),
     )
 
 

@@ -15,7 +15,7 @@ import ml_collections
 import numpy as np
 
 from sketcher_jax.agent import Policy
-from sketcher_jax.data.normalize import load_norm_stats
+from sketcher_jax.data import Ablation, EpisodeReader, PolicyIO, policy_norm_stats
 from sketcher_jax.models import SketcherModel
 from sketcher_jax.text import Tokenizer
 
@@ -30,13 +30,19 @@ class ClosedLoopEval:
     ):
         import mjx_envs
 
-        stats = Path(data) / "norm_stats.json"
+        io = PolicyIO.from_config(cfg.data)
+        reader = EpisodeReader(data)
+        stats = None
+        if not io.identity or reader.norm_stats() is not None:
+            stats = policy_norm_stats(reader, io, model.config.action_horizon)
         self.policy = Policy(
             model,
             None,
             tokenizer,
             max_len=cfg.data.max_len,
-            norm_stats=load_norm_stats(stats) if stats.exists() else None,
+            norm_stats=stats,
+            io=io,
+            ablation=Ablation.from_config(cfg.data),
         )
         S = self.policy.image_size
         tasks = tuple(cfg.eval_tasks) or tuple(cfg.data.tasks)

@@ -22,7 +22,16 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from sketcher_jax import checkpoints, sharding
-from sketcher_jax.data import PipelineConfig, SampleConfig, read_info, stage_dataset
+from sketcher_jax.data import (
+    Ablation,
+    EpisodeReader,
+    PipelineConfig,
+    PolicyIO,
+    SampleConfig,
+    policy_norm_stats,
+    read_info,
+    stage_dataset,
+)
 from sketcher_jax.data.pipeline import device_put
 from sketcher_jax.models import LossWeights, ModelConfig, SketcherModel, get_model_config
 from sketcher_jax.models.flops import train_flops_per_sample
@@ -115,15 +124,21 @@ def ensure_dataset(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
     )
 
 
-def write_assets(workdir: Path, cfg, mcfg: ModelConfig, tokenizer: Tokenizer, data: Path) -> None:
+def write_assets(
+    workdir: Path, cfg, mcfg: ModelConfig, tokenizer: Tokenizer, samples: SampleConfig, data: Path
+):
+    """config.json, model_config.json, tokenizer.model and the model-space norm_stats.json (the ones
+    the samples were normalised with) of a run: everything `agent.Policy.load` needs besides params."""
     assets = workdir / "assets"
     assets.mkdir(parents=True, exist_ok=True)
     (assets / "config.json").write_text(cfg.to_json_best_effort(indent=1))
     (assets / "model_config.json").write_text(json.dumps(mcfg.to_dict(), indent=1))
     (assets / "tokenizer.model").write_bytes(tokenizer.serialized_model)
-    stats = data / "norm_stats.json"
-    if stats.exists():
-        (assets / "norm_stats.json").write_text(stats.read_text())
+    reader = EpisodeReader(data)
+    if samples.io.identity and reader.norm_stats() is None:
+        return
+    stats = policy_norm_stats(reader, samples.io, samples.action_horizon)
+    (assets / "norm_stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
 
 
 class _Stop:
@@ -154,8 +169,17 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
 
     data_path = ensure_dataset(cfg, mcfg.vision.image_size)
     info = read_info(data_path)
+    io = PolicyIO.from_config(cfg.data)
+    dims = {name: info["features"][name]["shape"][-1] for name in ("state", "action")}
+    if io.state_dims is not None and io.state_dims > dims["state"]:
+        raise ConfigError(f"data.state_dims={io.state_dims} but the dataset's state has {dims['state']} dims")
+    if io.delta_action_dims > min(dims.values()):
+        raise ConfigError(
+            f"data.delta_action_dims={io.delta_action_dims} needs that many state and action dims; "
+            f"the dataset has state {dims['state']}, action {dims['action']}"
+        )
     for name in ("state", "action"):
-        dim = info["features"][name]["shape"][-1]
+        dim = dims[name]
         if dim > mcfg.action_dim:
             raise ConfigError(
                 f"the dataset's {name} has {dim} dims, more than the model's action_dim "
@@ -175,10 +199,15 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
     pcfg = PipelineConfig(
         batch_size=micro // jax.process_count(),
         samples=SampleConfig(
-            mcfg.action_horizon, image_size=mcfg.vision.image_size, action_dim=mcfg.action_dim
+            mcfg.action_horizon,
+            image_size=mcfg.vision.image_size,
+            action_dim=mcfg.action_dim,
+            io=io,
+            ablation=Ablation.from_config(cfg.data),
         ),
         seed=cfg.seed,
         num_workers=cfg.data.num_workers,
+        episode_cache=cfg.data.episode_cache,
         reasoning_weight=0.5 if cfg.data.mode_balanced else 1.0,
     )
     dataset, epoch_size = stage_dataset(
@@ -200,6 +229,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
         point_radius=cfg.augment.point_radius,
         loss=LossWeights(cfg.loss.text, cfg.loss.action),
         ema_decay=cfg.optimizer.ema_decay,
+        frozen=tuple(cfg.optimizer.frozen),
     )
 
     param_sh = sharding.logical_sharding(model.abstract_params(), mesh)
@@ -227,7 +257,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path) -> dict:
     if restored is not None:
         state, at = restored
         log.info("resumed from step %d in %s", at, ckpt.directory)
-    write_assets(workdir, cfg, mcfg, tokenizer, data_path)
+    write_assets(workdir, cfg, mcfg, tokenizer, pcfg.samples, data_path)
 
     step_fn = jax.jit(
         make_train_step(model, tx, step_cfg),

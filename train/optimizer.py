@@ -2,12 +2,14 @@
 
 Parts ("vision", "llm", "expert"; see `sketcher_jax.models.sketcher.param_group`) each get their
 own schedule through `optax.multi_transform`; frozen parts get `optax.set_to_zero()`, which has
-no state, so they carry no Adam moments. Global-norm clipping comes first, gradient
-accumulation wraps everything in `optax.MultiSteps`.
+no state, so they carry no Adam moments. Global-norm clipping comes first and measures the trained
+groups only (a frozen group's gradient, were it passed in, must not shrink the others' updates);
+gradient accumulation wraps everything in `optax.MultiSteps`.
 """
 
 from __future__ import annotations
 
+import jax
 import ml_collections
 import optax
 
@@ -50,7 +52,12 @@ def make_optimizer(
         transforms[group] = optax.adamw(schedules[group], b1=o.b1, b2=o.b2, weight_decay=o.weight_decay)
     tx = optax.multi_transform(transforms, param_groups)
     if o.clip_norm > 0:
-        tx = optax.chain(optax.clip_by_global_norm(o.clip_norm), tx)
+        frozen = tuple(o.frozen)
+
+        def trained(params):
+            return jax.tree.map(lambda group: group not in frozen, param_groups(params))
+
+        tx = optax.chain(optax.masked(optax.clip_by_global_norm(o.clip_norm), trained), tx)
     if cfg.grad_accumulation > 1:
         tx = optax.MultiSteps(tx, every_k_schedule=cfg.grad_accumulation)
     return tx, schedules

@@ -6,6 +6,12 @@ keyframe reference view in slot 2, the subtask's sketch as `sketch/<field>` arra
 action targets); `augmented_batch` perturbs the sketch (stage-3 augmentation) and hands it to
 `samples.model_batch`, which renders it onto the reference view with `sketch.render`, the same
 path the agent uses at inference.
+
+Only the trained parameter groups are differentiated: the loss is taken as a function of them with
+the frozen groups closed over, so no backward pass runs through a frozen tower (stage 3's vision
+tower), and the gradient norms (clipping and the logged `grad_norm`, `grad_norm/<group>`) cover only
+what is trained. Under gradient accumulation (`optax.MultiSteps`) the EMA advances once per applied
+optimiser update, not once per micro-step.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import optax
 from sketcher_jax import sketch
 from sketcher_jax.data import samples
 from sketcher_jax.models import Batch, LossWeights, SketcherModel
+from sketcher_jax.models.sketcher import PARAM_GROUPS, param_groups
 
 
 @flax.struct.dataclass
@@ -42,6 +49,16 @@ class StepConfig:
     point_radius: float = 5.0
     loss: LossWeights = LossWeights()
     ema_decay: float = 0.0
+    frozen: tuple[str, ...] = ()  # parameter groups not trained (the optimiser's `optimizer.frozen`)
+
+    def __post_init__(self):
+        unknown = set(self.frozen) - set(PARAM_GROUPS)
+        if unknown:
+            raise ValueError(
+                f"StepConfig.frozen has unknown groups {sorted(unknown)}; groups: {PARAM_GROUPS}"
+            )
+        if set(self.frozen) >= set(PARAM_GROUPS):
+            raise ValueError(f"StepConfig.frozen={self.frozen} freezes every group: nothing to train")
 
 
 def augmented_batch(raw: dict, rng: jax.Array, cfg: StepConfig) -> Batch:
@@ -56,20 +73,44 @@ def augmented_batch(raw: dict, rng: jax.Array, cfg: StepConfig) -> Batch:
 
 
 def make_train_step(model: SketcherModel, tx: optax.GradientTransformation, cfg: StepConfig):
-    """`step(state, raw_batch, rng) -> (state, metrics)`, pure; jit it with shardings + donation."""
+    """`step(state, raw_batch, rng) -> (state, metrics)`, pure; jit it with shardings + donation.
+
+    `tx` must freeze the groups `cfg.frozen` names (`train.optimizer.make_optimizer` does, from the
+    same config): their gradient is not computed and reaches `tx` as zeros."""
+    trained_groups = tuple(g for g in PARAM_GROUPS if g not in cfg.frozen)
 
     def step(state: TrainState, raw: dict, rng: jax.Array):
         k_aug, k_loss = jax.random.split(jax.random.fold_in(rng, state.step))
         batch = augmented_batch(raw, k_aug, cfg)
-        (_, metrics), grads = jax.value_and_grad(model.loss, has_aux=True)(
-            state.params, batch, k_loss, cfg.loss
-        )
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        leaves, treedef = jax.tree.flatten(state.params)
+        labels = jax.tree.leaves(param_groups(state.params))
+        trained = {g: [x for x, label in zip(leaves, labels) if label == g] for g in trained_groups}
+
+        def assemble(parts: dict[str, list], fill) -> Any:
+            """The params tree with `parts[group]` where trained and `fill(param)` where frozen."""
+            its = {g: iter(v) for g, v in parts.items()}
+            return treedef.unflatten(
+                [next(its[label]) if label in its else fill(x) for x, label in zip(leaves, labels)]
+            )
+
+        def loss_of_trained(parts):
+            return model.loss(assemble(parts, lambda x: x), batch, k_loss, cfg.loss)
+
+        (_, metrics), grads = jax.value_and_grad(loss_of_trained, has_aux=True)(trained)
+        updates, opt_state = tx.update(assemble(grads, jnp.zeros_like), state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ema = state.ema_params
         if ema is not None:
-            ema = optax.incremental_update(params, ema, 1.0 - cfg.ema_decay)
-        metrics = dict(metrics, grad_norm=optax.tree.norm(grads), update_norm=optax.tree.norm(updates))
+            rate = 1.0 - cfg.ema_decay
+            if isinstance(opt_state, optax.MultiStepsState):  # accumulating: only applied updates count
+                rate = jnp.where(opt_state.gradient_step > state.opt_state.gradient_step, rate, 0.0)
+            ema = optax.incremental_update(params, ema, rate)
+        metrics = dict(
+            metrics,
+            grad_norm=optax.tree.norm(grads),
+            update_norm=optax.tree.norm(updates),
+            **{f"grad_norm/{g}": optax.tree.norm(v) for g, v in grads.items()},
+        )
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema_params=ema), metrics
 
     return step

@@ -1,9 +1,10 @@
 """The See-Think-Sketch-Act agent over a batch of environments.
 
-At every control step each env pops the next action of its current chunk. Envs whose chunk is used
-up take a decision, all together in one batched model call (`Policy.decide`):
-  * gate <BOA>: sample an action chunk from the cached prefix and execute its first `replan_every`
-    actions (receding horizon);
+At every control step every env reads the gate, all together in one batched model call
+(`Policy.decide`: prefill + gate), and then pops the next action of its chunk:
+  * gate <BOA>: an env whose chunk is used up (or that has just reasoned) samples a new action chunk
+    from the cached prefix and executes its first `replan_every` actions (receding horizon); the
+    others keep executing theirs;
   * gate <BOR>: decode the reasoning (temporal reasoning, next subtask, spatial reasoning, Visual
     Sketch) with the KV cache, parse and validate it; a malformed or invalid generation is retried
     with sampling up to `retries` times, then the previous sketch is kept (both counted). The human /
@@ -11,6 +12,13 @@ up take a decision, all together in one batched model call (`Policy.decide`):
     view, the finished subtask goes to the history, and the env decides again (now with the new
     sketch image and subtask) until it acts; after `max_reasoning_per_step` reasonings in a row the
     action gate is forced (counted).
+The gate is read at every step, not only when a chunk runs out, because training labels <BOR> exactly
+on the frames where a subtask starts or the scene changes (`data.samples`): an agent that looked only
+every chunk would reason a few frames late, with a memory and a frame training never paired with a
+gate label, and would store a reference view the following action samples never used.
+What the export was trained with (`Policy.ablation`) shapes the agent as well: removed primitive kinds
+are dropped from every sketch, the sketch image stays masked without it, a task-level sketch keeps the
+first one, and a policy trained without reasoning always acts.
 Envs in different modes share every call: rows that do not need a call are masked, so the model is
 compiled once per batch size and never called per env.
 """
@@ -44,7 +52,8 @@ class AgentConfig:
     """Inference-time knobs.
 
     Attributes:
-      replan_every: actions executed from each chunk before the next decision (None: the whole chunk).
+      replan_every: actions executed from each chunk before a new one is sampled (None: the whole chunk);
+        the gate is read at every step regardless, and a reasoning starts a new chunk at once.
       temperature: reasoning decode temperature of the first attempt (0 = greedy).
       retries: extra attempts, sampled at `retry_temperature`, for a malformed / invalid generation.
       max_reasoning_per_step: reasonings in a row before the action gate is forced.
@@ -144,8 +153,8 @@ class SketchAgent:
         extras: Sequence[Mapping[str, Any]] | None = None,
     ) -> np.ndarray:
         """Next env action f32[B, action_dim] for ego images u8[B, H, W, 3], wrist images and proprio
-        f32[B, P]. `extras[i]` is passed to `on_sketch` with env i's observation (e.g. 'gt_sketch'
-        for the oracle corrector)."""
+        f32[B, P] (every env reads the gate first). `extras[i]` is passed to `on_sketch` with env i's
+        observation (e.g. 'gt_sketch' for the oracle corrector)."""
         base, wrist, state = self._fill(base, wrist, state, extras, fresh=False)
         out = np.stack([m.queue[0] for m in self.memory])
         for m in self.memory:
@@ -170,13 +179,16 @@ class SketchAgent:
         return out
 
     def _fill(self, base, wrist, state, extras, *, fresh: bool):
-        """Decides (batched) until every env has queued actions; `fresh` drops the queues first."""
+        """Every env decides (batched) until it acts; then each has queued actions. `fresh` drops the
+        queues first."""
         if len(base) != len(self.memory):
             raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
         base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
-        need = np.array([fresh or m.queue is None or len(m.queue) == 0 for m in self.memory])
+        need = np.ones(len(self.memory), bool)
         for m in self.memory:
             m.streak = 0
+            if fresh:
+                m.queue = None
         while need.any():
             need &= ~self._decide(base, wrist, state, need, extras)
         return base, wrist, state
@@ -185,20 +197,22 @@ class SketchAgent:
         p, H, W = self.policy, base.shape[1], base.shape[2]
         refs, valid, sketches, prompts = [], [], [], []
         for i, m in enumerate(self.memory):
-            has = m.sketch is not None
+            has = m.sketch is not None and p.ablation.sketch_image  # trained without: always masked
             refs.append(m.reference if has else np.zeros_like(base[i]))
             valid.append(has)
-            drawn = None if self.config.ablate == "no_sketch" else m.sketch
+            drawn = m.sketch if has and self.config.ablate != "no_sketch" else None
             sketches.append(p.sketch_fields(drawn, W, H))
             prompts.append(p.prompt(m.instruction, m.history, m.subtask))
         return p.batch(base, wrist, np.stack(refs), np.array(valid), sketches, prompts, state)
 
     def _decide(self, base, wrist, state, need, extras) -> np.ndarray:
-        """One batched decision for the rows in `need`; returns the rows that now have actions."""
+        """One batched decision for the rows in `need`; returns the rows that act (and have actions: a
+        new chunk where the old one is used up or the env has just reasoned)."""
         p, cfg, cnt = self.policy, self.config, self.counts
         t0 = time.perf_counter()
         batch = self._batch(base, wrist, state)
-        force = need & np.array([m.streak >= cfg.max_reasoning_per_step for m in self.memory])
+        stuck = np.array([m.streak >= cfg.max_reasoning_per_step for m in self.memory])
+        force = need & (stuck | (not p.ablation.reasoning))
         t1 = time.perf_counter()
         cache, logits, gate, mstate = jax.block_until_ready(p.decide(p.params, batch, force))
         t2 = time.perf_counter()
@@ -208,21 +222,22 @@ class SketchAgent:
         acting = need & (gate == p.model.config.boa_id)
         reasoning = need & ~acting
         cnt["decisions"] += need
-        cnt["forced_actions"] += force
+        cnt["forced_actions"] += need & stuck  # a policy without reasoning is not "forced"
         for i in np.flatnonzero(need):
             mode = "action" if acting[i] else "reasoning"
             m = self.memory[i]
             cnt["mode_switches"][i] += m.mode != "none" and m.mode != mode
             m.mode = mode
-        if acting.any():
+        renew = acting & np.array([m.queue is None or len(m.queue) == 0 or m.streak > 0 for m in self.memory])
+        if renew.any():
             t = time.perf_counter()
             chunk = np.asarray(p.act(p.params, cache, mstate, self._next_key()))
             self.timers["action_s"] += time.perf_counter() - t
-            actions = p.env_actions(chunk, self.action_dim)
+            actions = p.env_actions(chunk, self.action_dim, state)
             n = cfg.replan_every or p.horizon
-            for i in np.flatnonzero(acting):
+            for i in np.flatnonzero(renew):
                 self.memory[i].queue = actions[i, :n]
-            cnt["action_chunks"] += acting
+            cnt["action_chunks"] += renew
         if reasoning.any():
             self._reason(cache, logits, reasoning, base, wrist, state, extras)
         return acting
@@ -263,12 +278,13 @@ class SketchAgent:
                 continue
             r, sketch = results[i]
             sketch, subtask = self._human(i, sketch, r.subtask, base[i], wrist[i], state[i], extras, W, H)
+            sketch = p.ablation.keep(sketch)
             if subtask != m.subtask:
                 if m.subtask is not None:
                     m.history.append(m.subtask)
                 m.subtask = subtask
             m.reasoning = dataclasses.replace(r, sketch=sketch, subtask=subtask).to_text()
-            if cfg.ablate == "task_level" and m.sketch is not None:
+            if (cfg.ablate == "task_level" or p.ablation.task_level_sketch) and m.sketch is not None:
                 continue  # one sketch for the whole task
             m.sketch, m.reference = sketch, base[i].copy()
 

@@ -22,7 +22,15 @@ import numpy as np
 
 from sketcher_jax import checkpoints
 from sketcher_jax.data.normalize import Mode, NormStats, load_norm_stats, normalize, unnormalize
-from sketcher_jax.data.samples import NUM_IMAGES, SKETCH_FIELDS, SKETCH_PREFIX, model_batch, resize
+from sketcher_jax.data.samples import (
+    NUM_IMAGES,
+    SKETCH_FIELDS,
+    SKETCH_PREFIX,
+    Ablation,
+    model_batch,
+    resize,
+)
+from sketcher_jax.data.transforms import PolicyIO
 from sketcher_jax.models import ModelConfig, SketcherModel
 from sketcher_jax.sketch import Sketch, SketchSpec, to_arrays
 from sketcher_jax.text import SequenceBuilder, Tokenizer
@@ -63,6 +71,8 @@ class Policy:
         sketch_spec: SketchSpec | None = None,
         max_reasoning_tokens: int | None = None,
         num_flow_steps: int = 10,
+        io: PolicyIO | None = None,
+        ablation: Ablation | None = None,
     ):
         c = model.config
         if c.num_images != NUM_IMAGES:
@@ -80,8 +90,9 @@ class Policy:
         self.max_reasoning_tokens = int(max_reasoning_tokens or self.text_len)
         if self.max_reasoning_tokens < 1:
             raise PolicyError(f"max_reasoning_tokens must be >= 1, got {max_reasoning_tokens}")
-        self.norm_stats, self.norm_mode = norm_stats, norm_mode
+        self.norm_stats, self.norm_mode, self.io = norm_stats, norm_mode, io or PolicyIO()
         self.sketch_spec = sketch_spec or SketchSpec()
+        self.ablation = ablation or Ablation()  # what the run trained with (the agent follows it)
         self.num_flow_steps = int(num_flow_steps)
         self.image_size = c.vision.image_size
         self.horizon = c.action_horizon
@@ -92,7 +103,8 @@ class Policy:
 
     @classmethod
     def load(cls, path: str | os.PathLike, *, shardings=None, max_len: int | None = None, **kwargs) -> Policy:
-        """A policy from a `train.export` directory (params + model_config.json + assets/)."""
+        """A policy from a `train.export` directory (params + model_config.json + assets/); what the run
+        trained with (`PolicyIO`, `Ablation`) comes from assets/config.json's `data` section."""
         path = Path(path).expanduser()
         params, mcfg, _ = checkpoints.load_export(path, shardings=shardings)
         assets = path / "assets"
@@ -110,6 +122,12 @@ class Policy:
         tokenizer = load_tokenizer(assets, cfg.get("tokenizer_preset", "auto"), mcfg)
         stats_file = assets / "norm_stats.json"
         stats = load_norm_stats(stats_file) if stats_file.is_file() else None
+        kwargs.setdefault("io", PolicyIO.from_config(cfg.get("data", {})))
+        if "ablation" not in kwargs:
+            try:
+                kwargs["ablation"] = Ablation.from_config(cfg.get("data", {}))
+            except ValueError as e:
+                raise PolicyError(f"{cfg_file}: data: {e}") from None
         return cls(SketcherModel(mcfg), params, tokenizer, max_len=int(max_len), norm_stats=stats, **kwargs)
 
     # -- host-side conversions -------------------------------------------------------------------
@@ -121,14 +139,16 @@ class Policy:
         return np.concatenate([x, np.zeros((*x.shape[:-1], A - x.shape[-1]), np.float32)], -1)
 
     def model_state(self, state: np.ndarray) -> np.ndarray:
-        """Env proprio f32[B, P] -> normalised, padded model state f32[B, action_dim]."""
-        state = np.asarray(state, np.float32)
+        """Env proprio f32[B, P] -> normalised, padded model state f32[B, action_dim] (the dims
+        `io` keeps)."""
+        state = self.io.state(state)
         if self.norm_stats is not None:
             state = normalize(state, self.norm_stats.state, self.norm_mode)
         return self._pad(state.astype(np.float32))
 
-    def env_actions(self, chunk: np.ndarray, action_dim: int) -> np.ndarray:
-        """Model chunk f32[B, H, action_dim_model] -> env actions f32[B, H, action_dim] (unnormalised)."""
+    def env_actions(self, chunk: np.ndarray, action_dim: int, state: np.ndarray) -> np.ndarray:
+        """Model chunk f32[B, H, action_dim_model] -> env actions f32[B, H, action_dim] (unnormalised,
+        deltas added to the env proprio `state` f32[B, P] the chunk was predicted from)."""
         a = np.asarray(chunk, np.float32)[..., :action_dim]
         if self.norm_stats is not None:
             if self.norm_stats.action.dim != action_dim:
@@ -136,7 +156,7 @@ class Policy:
                     f"norm stats describe {self.norm_stats.action.dim} action dims, the env has {action_dim}"
                 )
             a = unnormalize(a, self.norm_stats.action, self.norm_mode)
-        return a.astype(np.float32)
+        return self.io.to_env(a, state)
 
     def prompt(self, instruction: str, history, subtask: str | None) -> dict[str, np.ndarray]:
         """Prefix-only text (the model picks the gate): tokens i32[L], input_mask / ar_mask bool[L].

@@ -36,7 +36,15 @@ from sketcher_jax.data.pipeline import (
     measure_throughput,
     mode_balanced,
 )
-from sketcher_jax.data.samples import SampleBuilder, SampleConfig, model_batch, sample_refs, sketch_arrays
+from sketcher_jax.data.samples import (
+    Ablation,
+    SampleBuilder,
+    SampleConfig,
+    model_batch,
+    sample_refs,
+    sketch_arrays,
+)
+from sketcher_jax.data.transforms import PolicyIO, policy_norm_stats
 
 _LAZY = {
     "CorpusReader": "corpora",
@@ -60,6 +68,7 @@ _LAZY = {
     "write_rlds": "rlds",
 }
 __all__ = [
+    "Ablation",
     "Annotation",
     "CorpusReader",
     "DatasetError",
@@ -73,6 +82,7 @@ __all__ = [
     "NormStats",
     "ObjectInfo",
     "PipelineConfig",
+    "PolicyIO",
     "RLDSMapping",
     "RLDSMappingError",
     "RLDSReader",
@@ -95,6 +105,7 @@ __all__ = [
     "make_dataset",
     "measure_throughput",
     "mode_balanced",
+    "policy_norm_stats",
     "model_batch",
     "normalize",
     "read_info",

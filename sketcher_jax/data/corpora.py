@@ -63,6 +63,7 @@ from sketcher_jax.data.samples import (
     resize,
     sample_refs,
 )
+from sketcher_jax.data.transforms import policy_norm_stats
 from sketcher_jax.sketch import parse, to_arrays
 from sketcher_jax.text import SequenceBuilder
 from sketcher_jax.text.sequence import SequenceTooLongError
@@ -523,7 +524,11 @@ def reasoning_dataset(
 ) -> grain.IterDataset:
     """Stage 2: the reasoning samples of an episode dataset only, repeated and reshuffled every epoch."""
     reader = data if isinstance(data, EpisodeReader) else EpisodeReader(data)
-    norm = reader.norm_stats() if config.normalize else None
+    norm = None
+    if config.normalize:
+        norm = policy_norm_stats(reader, config.samples.io, config.samples.action_horizon)
+    if not config.samples.ablation.reasoning:
+        raise ValueError("a reasoning-only dataset needs reasoning samples; the config has reasoning off")
     builder = SampleBuilder(sequences, config.samples, norm)
     r_refs, _ = sample_refs(reader.info["episodes"])
     if len(r_refs) == 0:
@@ -612,7 +617,7 @@ def stage_dataset(
     cached in `cache_dir`, default `<data>/../corpora`) plus `corpora`."""
     if stage == 3:
         reader = EpisodeReader(data)
-        r, a = sample_refs(reader.info["episodes"])
+        r, a = sample_refs(reader.info["episodes"], reasoning=config.samples.ablation.reasoning)
         if config.reasoning_weight >= 1.0:  # a stage-3 config with mode_balanced off: reasoning only
             return reasoning_dataset(reader, sequences, config), len(r)
         return make_dataset(reader, sequences, config), len(r) + len(a)

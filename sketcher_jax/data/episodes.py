@@ -2,7 +2,8 @@
 
 An `Episode` is a dataclass of numpy arrays (one robot trajectory) plus its language instruction and
 an optional `Annotation` (subtasks with their text, Visual Sketch JSON and reasoning; scene-change
-events). `to_rlds` / `from_rlds` convert to and from the nested RLDS dict layout:
+events and the re-plans made at them). `to_rlds` / `from_rlds` convert to and from the nested RLDS
+dict layout:
 
     {"steps": {"observation": {"base_rgb", "wrist_rgb", "state"}, "action", "is_first", "is_last"},
      "language_instruction": str, "annotation": JSON str}
@@ -102,19 +103,57 @@ class Subtask:
 
 
 @dataclasses.dataclass(frozen=True)
+class Replan:
+    """The plan made at a scene change inside a subtask: the running subtask's reasoning and Visual
+    Sketch as they are at that step (the disturbance moved things), drawn on that step's base image.
+
+    Attributes:
+      step: the scene change (one of `Annotation.scene_changes`, not a subtask start).
+      sketch: the Visual Sketch JSON, in ego pixels of the base image at `step`.
+      temporal, spatial: the reasoning at `step` (single lines).
+    """
+
+    step: int
+    sketch: str
+    temporal: str = ""
+    spatial: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> Replan:
+        return cls(
+            step=int(d["step"]),
+            sketch=str(d["sketch"]),
+            temporal=str(d.get("temporal", "")),
+            spatial=str(d.get("spatial", "")),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
 class Annotation:
-    """Subtasks in step order (non-overlapping) and scene-change steps (re-planning points)."""
+    """Subtasks in step order (non-overlapping), scene-change steps (re-planning points) and the
+    re-plans of those scene changes whose new sketch is known (`Replan`, sorted by step). A scene
+    change without a `Replan` (datasets from before re-plans were stored, automatic annotation)
+    re-plans with its subtask's own sketch and reasoning."""
 
     subtasks: tuple[Subtask, ...] = ()
     scene_changes: tuple[int, ...] = ()
+    replans: tuple[Replan, ...] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "subtasks", tuple(self.subtasks))
         object.__setattr__(self, "scene_changes", tuple(sorted({int(s) for s in self.scene_changes})))
+        object.__setattr__(self, "replans", tuple(sorted(self.replans, key=lambda r: r.step)))
 
     def to_json(self) -> str:
         return json.dumps(
-            {"subtasks": [s.to_dict() for s in self.subtasks], "scene_changes": list(self.scene_changes)}
+            {
+                "subtasks": [s.to_dict() for s in self.subtasks],
+                "scene_changes": list(self.scene_changes),
+                "replans": [r.to_dict() for r in self.replans],
+            }
         )
 
     @classmethod
@@ -124,13 +163,15 @@ class Annotation:
             return cls(
                 subtasks=tuple(Subtask.from_dict(s) for s in d.get("subtasks", [])),
                 scene_changes=tuple(int(s) for s in d.get("scene_changes", [])),
+                replans=tuple(Replan.from_dict(r) for r in d.get("replans", [])),
             )
         except (ValueError, KeyError, TypeError) as e:
             raise DatasetError(f"malformed annotation JSON: {type(e).__name__}: {e}") from None
 
     def check(self, num_steps: int) -> None:
         """Raises `DatasetError` unless subtasks are ordered, non-empty, within [0, num_steps), with
-        parseable sketches and single-line texts, and scene changes are valid steps."""
+        parseable sketches and single-line texts, scene changes are valid steps, and every re-plan sits on
+        a scene change that is not a subtask start (one per step, parseable sketch, single-line texts)."""
         from sketcher_jax.sketch import SketchError, parse
 
         prev_end = 0
@@ -156,10 +197,34 @@ class Annotation:
         for s in self.scene_changes:
             if not 0 <= s < num_steps:
                 raise DatasetError(f"scene change at step {s} outside [0, {num_steps})")
+        starts = {s.start for s in self.subtasks}
+        steps = [r.step for r in self.replans]
+        if len(set(steps)) != len(steps):
+            raise DatasetError(f"two re-plans at one step: {steps}")
+        for r in self.replans:
+            if r.step not in self.scene_changes:
+                raise DatasetError(
+                    f"re-plan at step {r.step} is not a scene change {list(self.scene_changes)}"
+                )
+            if r.step in starts:
+                raise DatasetError(
+                    f"re-plan at step {r.step}: a subtask starts there (its plan is the subtask's)"
+                )
+            for name in ("temporal", "spatial"):
+                if "\n" in getattr(r, name) or "\r" in getattr(r, name):
+                    raise DatasetError(f"re-plan at step {r.step}: {name} must be a single line")
+            try:
+                parse(r.sketch)
+            except SketchError as e:
+                raise DatasetError(f"re-plan at step {r.step}: bad sketch JSON: {e}") from None
 
     def reasoning_steps(self) -> list[int]:
         """Steps that get a reasoning sample: every subtask start and every scene change."""
         return sorted({s.start for s in self.subtasks} | set(self.scene_changes))
+
+    def replan_at(self, step: int) -> Replan | None:
+        """The stored re-plan of the scene change at `step`, None if there is none."""
+        return next((r for r in self.replans if r.step == step), None)
 
     def subtask_at(self, step: int) -> int:
         """Index of the subtask running at `step` (the last one started at or before it), -1 if none."""

@@ -35,6 +35,7 @@ import numpy as np
 from sketcher_jax.data.episodes import EpisodeReader
 from sketcher_jax.data.normalize import NormStats
 from sketcher_jax.data.samples import SampleBuilder, SampleConfig, sample_refs
+from sketcher_jax.data.transforms import policy_norm_stats
 from sketcher_jax.text import SequenceBuilder
 
 
@@ -157,7 +158,7 @@ class PipelineConfig:
       num_workers: worker processes (`mp_prefetch`); 0 = none.
       worker_buffer: batches buffered per worker.
       episode_cache: decoded episodes kept per process.
-      normalize: normalise state/action with the dataset's norm stats.
+      normalize: normalise state/action with the model-space norm stats (`transforms.policy_norm_stats`).
       shard_index / shard_count: this process's slice of the stream (None = jax.process_index/count).
     """
 
@@ -182,15 +183,16 @@ def make_dataset(
     *,
     norm_stats: NormStats | None = None,
 ) -> grain.IterDataset:
-    """The batched `IterDataset` of mode-balanced samples of the dataset at `data`.
+    """The batched `IterDataset` of mode-balanced samples of the dataset at `data` (action samples only
+    when `config.samples.ablation.reasoning` is off: the pi0-style baseline).
 
     Norm stats: `norm_stats` if given, else the dataset's (when `config.normalize`).
     """
     reader = data if isinstance(data, EpisodeReader) else EpisodeReader(data)
     if norm_stats is None and config.normalize:
-        norm_stats = reader.norm_stats()
+        norm_stats = policy_norm_stats(reader, config.samples.io, config.samples.action_horizon)
     builder = SampleBuilder(sequences, config.samples, norm_stats if config.normalize else None)
-    r_refs, a_refs = sample_refs(reader.info["episodes"])
+    r_refs, a_refs = sample_refs(reader.info["episodes"], reasoning=config.samples.ablation.reasoning)
     ds = mode_balanced(list(r_refs), list(a_refs), seed=config.seed, reasoning_weight=config.reasoning_weight)
     index, count = config.shard_index, config.shard_count
     if index is None or count is None:

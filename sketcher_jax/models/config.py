@@ -131,13 +131,23 @@ VARIANTS: dict[str, ModelConfig] = {
         dtype="bfloat16",
         remat="full",
     ),
-    # One-GPU experiments: ViT-S/16 at 112 px (49 tokens/image) + 8-layer Gemma-style streams.
+    # One-GPU experiments: ViT-S at 112 px in 14-px patches (64 tokens/image, a block spans about one
+    # patch) + 8-layer Gemma-style streams.
     "small": ModelConfig(
-        vision=dataclasses.replace(siglip.VIT_S_16, image_size=112),
+        vision=dataclasses.replace(siglip.VIT_S_16, patch_size=14, image_size=112),
         backbone=GemmaConfig(width=512, depth=8, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64),
         expert=GemmaConfig(width=256, depth=8, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
         action_horizon=10,
         dtype="bfloat16",
+    ),
+    # Learns closed loop on a 2-core CPU within the hour: 8-px patches (64 tokens per 64-px image) so
+    # that a block (about 6 px) is resolved, 3-layer streams.
+    "mini": ModelConfig(
+        vision=siglip.MINI,
+        backbone=GemmaConfig(width=128, depth=3, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32),
+        expert=GemmaConfig(width=64, depth=3, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=32),
+        action_dim=16,
+        action_horizon=4,
     ),
     # CPU tests and the quickstart.
     "tiny": ModelConfig(

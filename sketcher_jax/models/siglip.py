@@ -90,6 +90,8 @@ class VisionConfig:
 SO400M_14 = VisionConfig(width=1152, depth=27, mlp_dim=4304, num_heads=16, patch_size=14, image_size=224)
 # ViT-S/16 class for one-GPU experiments; use dataclasses.replace(VIT_S_16, image_size=128) for fewer tokens.
 VIT_S_16 = VisionConfig(width=384, depth=12, mlp_dim=1536, num_heads=6, patch_size=16, image_size=224)
+# CPU learning runs (`mini`): 64 px images in 8-px patches -> 8x8 = 64 tokens per image.
+MINI = VisionConfig(width=96, depth=3, mlp_dim=192, num_heads=3, patch_size=8, image_size=64)
 # CPU tests and the quickstart: 64 px images -> 4x4 = 16 tokens per image.
 TINY = VisionConfig(width=64, depth=2, mlp_dim=128, num_heads=2, patch_size=16, image_size=64)
 

@@ -204,7 +204,10 @@ class PolicyServer(BackgroundServer):
                 raise ProtocolError(f"{key!r} is {x.shape[1]}x{x.shape[0]}; images up to {MAX_IMAGE_SIDE} px")
         state = np.concatenate([vector(get(k, "state"), k) for k in m.state])
         limit = self.policy.model.config.action_dim
-        if self.state_dim is not None and len(state) != self.state_dim:
+        kept = self.policy.io.state_dims
+        if kept is not None and len(state) < kept:
+            raise ProtocolError(f"state has {len(state)} dims, the policy reads the first {kept}")
+        if kept is None and self.state_dim is not None and len(state) != self.state_dim:
             raise ProtocolError(f"state has {len(state)} dims, the policy's norm stats {self.state_dim}")
         if len(state) > limit:
             raise ProtocolError(f"state has {len(state)} dims, more than the model's {limit}")

@@ -100,16 +100,20 @@ class Reasoning:
         return format_reasoning(self.temporal, self.subtask, self.spatial, self.sketch)
 
 
-def format_reasoning(temporal: str, subtask: str, spatial: str, sketch: Sketch) -> str:
+def format_reasoning(temporal: str, subtask: str, spatial: str | None, sketch: Sketch) -> str:
     """The reasoning target text (between <BOR> and <EOR>), one field per line:
 
     "Temporal: {temporal}\\nSubtask: {subtask}\\nSpatial: {spatial}\\nSketch: {sketch JSON}"
 
-    Fields must be single-line (newlines delimit fields); the subtask must not be empty.
+    `spatial=None` leaves the "Spatial:" line out (the w/o-spatial-reasoning ablation; `parse_reasoning`
+    reads it back with an empty spatial). Fields must be single-line (newlines delimit fields); the
+    subtask must not be empty.
     """
     if not isinstance(sketch, Sketch):
         raise TypeError(f"sketch must be a Sketch, got {type(sketch).__name__}")
-    values = {"Temporal": temporal, "Subtask": subtask, "Spatial": spatial}
+    values = {"Temporal": temporal, "Subtask": subtask}
+    if spatial is not None:
+        values["Spatial"] = spatial
     for name, value in values.items():
         if not isinstance(value, str):
             raise TypeError(f"{name.lower()} must be a str, got {type(value).__name__}")

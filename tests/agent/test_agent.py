@@ -2,12 +2,15 @@
 human-in-the-loop callback, the oracle corrector, ablations. The model is the real `tiny` network
 (random weights); its gate and reasoning are scripted so every branch is exercised deterministically."""
 
+import json
+
 import jax
 import numpy as np
 import pytest
 
-from sketcher_jax.agent import AgentConfig, OracleCorrector, SketchAgent
-from sketcher_jax.data.samples import SKETCH_PREFIX
+from sketcher_jax import checkpoints
+from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy, PolicyError, SketchAgent
+from sketcher_jax.data.samples import SKETCH_PREFIX, Ablation
 from sketcher_jax.sketch import Sketch, to_arrays
 from sketcher_jax.text import format_reasoning
 from tests.agent._scripted import scripted_policy
@@ -60,14 +63,67 @@ def test_mixed_modes_in_one_batch_and_memory_updates(policy):
     assert c["reasoning_calls"].tolist() == [1, 0, 0] and c["action_chunks"].tolist() == [1, 1, 1]
     assert c["mode_switches"].tolist() == [1, 0, 0] and c["parse_failures"].sum() == 0
     assert policy.decide_calls == 2
-    # The chunk (H = 4) is executed before the next decision: three more steps without a model call.
+    # The chunk (H = 4) runs on while the gate is read at every step: one prefill per step, no new chunk.
     for _ in range(policy.horizon - 1):
         agent.act(*obs())
-    assert policy.decide_calls == 2
+    assert policy.decide_calls == 2 + policy.horizon - 1 and c["action_chunks"].tolist() == [1, 1, 1]
     # A new subtask pushes the finished one into the history.
     script(policy, [[True, False, False], [False] * 3], {0: [reasoning("place it on blue")]})
     agent.act(*obs(1))
     assert agent.memory[0].history == ["pick the red block"] and agent.memory[0].subtask == "place it on blue"
+
+
+def test_the_gate_is_read_at_every_step_so_reasoning_happens_on_that_frame(policy):
+    """Training labels <BOR> on the frame where a subtask starts (`data.samples`): an agent in the middle
+    of a chunk must reason on that frame, store it as the reference view and act on a fresh chunk."""
+    agent = fresh(policy, [[False] * 3], {})
+    agent.act(*obs(0))
+    script(policy, [[False, True, False], [False] * 3], {1: [reasoning("place it", OTHER)]})
+    agent.act(*obs(1))
+    m = agent.memory[1]
+    assert m.subtask == "place it" and m.sketch == OTHER
+    np.testing.assert_array_equal(m.reference, obs(1)[0][1])
+    c = agent.counts
+    assert c["decisions"].tolist() == [2, 3, 2] and c["action_chunks"].tolist() == [1, 2, 1]
+    assert [len(x.queue) for x in agent.memory] == [
+        policy.horizon - 2,
+        policy.horizon - 1,
+        policy.horizon - 2,
+    ]
+
+
+def test_what_the_run_trained_with_shapes_the_agent(policy, monkeypatch):
+    """`Policy.ablation` (from the export's config): no reasoning -> always act; no sketch image -> the
+    slot stays masked; removed primitive kinds never reach the sketch; a spatial-free target parses."""
+    monkeypatch.setattr(policy, "ablation", Ablation(reasoning=False))
+    agent = fresh(policy, [[True] * 3], {})
+    agent.act(*obs())
+    assert agent.counts["reasoning_calls"].sum() == 0 and agent.counts["action_chunks"].tolist() == [1, 1, 1]
+    assert agent.counts["forced_actions"].sum() == 0 and policy.decide_calls == 1
+    monkeypatch.setattr(policy, "ablation", Ablation(sketch_image=False, sketch_primitives=("box",)))
+    no_spatial = format_reasoning("I see the blocks.", "pick", None, GOOD)
+    agent = fresh(policy, [[True, False, False], [False] * 3], {0: [no_spatial]})
+    agent.act(*obs())
+    assert agent.memory[0].subtask == "pick" and agent.memory[0].sketch == Sketch(boxes=GOOD.boxes)
+    batch = agent._batch(*obs())
+    assert not batch["image_mask"][:, 2].any() and not batch["sketch_valid"].any()
+    assert not batch[SKETCH_PREFIX + "box_mask"].any() and not batch["images"][:, 2].any()
+
+
+def test_policy_load_reads_the_run_ablation(policy, tmp_path):
+    export = checkpoints.save_export(tmp_path / "export", policy.params, policy.model.config)
+    (export / "assets").mkdir()
+    (export / "assets" / "tokenizer.model").write_bytes(policy.tokenizer.serialized_model)
+    data = {"max_len": 448, "sketch_primitives": ["box", "arrow"], "spatial_reasoning": False}
+    (export / "assets" / "config.json").write_text(json.dumps({"data": data}))
+    loaded = Policy.load(export)
+    assert loaded.ablation == Ablation(sketch_primitives=("box", "arrow"), spatial_reasoning=False)
+    (export / "assets" / "config.json").write_text(json.dumps({"data": {"max_len": 448}}))
+    assert Policy.load(export).ablation == Ablation()  # runs from before the knobs: everything on
+    data["sketch_primitives"] = ["circle"]
+    (export / "assets" / "config.json").write_text(json.dumps({"data": data}))
+    with pytest.raises(PolicyError, match="config.json: data: sketch_primitives"):
+        Policy.load(export)
 
 
 def test_malformed_sketch_retries_then_keeps_the_previous_sketch(policy):

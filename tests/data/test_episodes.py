@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -17,6 +18,7 @@ from sketcher_jax.data import (
     read_info,
     write_dataset,
 )
+from sketcher_jax.data.episodes import Replan
 from tests.data import _synthetic as S
 
 ARRAYS = ("base_rgb", "wrist_rgb", "state", "action", "is_first", "is_last")
@@ -65,6 +67,31 @@ def test_schema_errors():
         ep.replace(annotation=Annotation(subtasks=(bad.__class__(0, 3, "x", "{'bbox': 1}"),)))
     with pytest.raises(DatasetError, match="malformed"):
         Annotation.from_json("{not json")
+
+
+def test_replans_round_trip_and_older_annotations_still_read():
+    """Re-plans (the plan at a scene change) survive JSON, bytes and RLDS; an annotation written before
+    they existed (no "replans" key) reads as one without re-plans; bad re-plans name the problem."""
+    ann = S.ground_truth()
+    replan = Replan(20, '{"bbox": [[1, 2, 5, 6]]}', temporal="It moved.", spatial="The box is new.")
+    ep = S.episode().replace(annotation=dataclasses.replace(ann, replans=(replan,)))
+    assert ep.annotation.replan_at(20) == replan and ep.annotation.replan_at(13) is None
+    assert Annotation.from_json(ep.annotation.to_json()) == ep.annotation
+    assert_same(Episode.from_bytes(ep.to_bytes()), ep)
+    assert_same(Episode.from_rlds(ep.to_rlds()), ep)
+    old = json.dumps({"subtasks": [s.to_dict() for s in ann.subtasks], "scene_changes": [20]})
+    assert Annotation.from_json(old) == ann and ann.replans == ()
+    for bad, match in (
+        (dataclasses.replace(replan, step=21), "re-plan at step 21 is not a scene change"),
+        (dataclasses.replace(replan, step=13), "a subtask starts there"),
+        (dataclasses.replace(replan, sketch="{'bbox': 1}"), "re-plan at step 20: bad sketch"),
+        (dataclasses.replace(replan, spatial="two\nlines"), "spatial must be a single line"),
+    ):
+        changes = (13, 20) if bad.step == 13 else (20,)
+        with pytest.raises(DatasetError, match=match):
+            ep.replace(annotation=Annotation(ann.subtasks, scene_changes=changes, replans=(bad,)))
+    with pytest.raises(DatasetError, match="two re-plans at one step"):
+        ep.replace(annotation=dataclasses.replace(ann, replans=(replan, replan)))
 
 
 def test_write_read(tmp_path):

@@ -1,11 +1,20 @@
-"""The evaluate CLI with the scripted expert: metrics.json and the --video MP4s (ground-truth sketch
-overlay). The checkpoint path is covered by tests/agent/test_end_to_end.py."""
+"""The evaluate CLI with the scripted expert (metrics.json, --video MP4s with the ground-truth sketch),
+failure attribution on hand-made step records, and attribution in the closed loop with a scripted
+agent. The checkpoint path is covered by tests/agent/test_end_to_end.py."""
 
 import json
 
 import cv2
+import jax
+import numpy as np
+import pytest
 
-from mjx_envs import evaluate
+import mjx_envs
+from mjx_envs import evaluate, sketch_gt
+from mjx_envs.evaluate import CAUSES, GroundTruthSketcher, StepRecord, attribute_failure, sketch_on_target
+from mjx_envs.generate import _integer_pixels
+from sketcher_jax.sketch import Sketch
+from sketcher_jax.text import format_reasoning
 
 
 def test_expert_metrics_and_video(tmp_path):
@@ -23,3 +32,173 @@ def test_expert_metrics_and_video(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
     ok, img = cap.read()
     assert ok and img.shape[:2] == (224 + 36, 224)
+
+
+# -- failure attribution on hand-made records ------------------------------------------------------------
+
+
+def _steps(n, subtasks=None, **at):
+    """n records (GT subtask per step from `subtasks`, default 0) that act every step; `at[name]` =
+    {step: value} sets fields at given steps."""
+    out = []
+    for t in range(n):
+        fields = {"subtask": subtasks[t] if subtasks else 0, "acted": True}
+        fields.update({k: v[t] for k, v in at.items() if t in v})
+        out.append(StepRecord(**fields))
+    return out
+
+
+GOOD_STEP = {"reasoned": {0: True}, "subtask_ok": {0: True}, "sketch_ok": {0: True}}
+
+
+@pytest.mark.parametrize(
+    "steps, cause",
+    [
+        (_steps(6, **GOOD_STEP), "action"),  # a good plan, acted on: the action failed
+        (_steps(6, reasoned={0: True, 3: True}, fell_back={3: True}, subtask_ok={0: True}), "parse_failure"),
+        # the earliest cause wins, whatever its kind ...
+        (
+            _steps(
+                6,
+                reasoned={0: True, 4: True},
+                subtask_ok={0: True, 4: True},
+                sketch_ok={0: False, 4: True},
+                fell_back={4: True},
+            ),
+            "sketch_off_target",
+        ),
+        # ... and at the same step the order of CAUSES breaks the tie
+        (_steps(3, reasoned={0: True}, subtask_ok={0: False}, sketch_ok={0: False}), "wrong_subtask"),
+        (_steps(3, reasoned={0: True}, fell_back={0: True}, subtask_ok={0: False}), "parse_failure"),
+        # a sketch without ground truth to compare with is not judged
+        (_steps(3, reasoned={0: True}, subtask_ok={0: True}, sketch_ok={0: None}), "action"),
+        # the GT subtask advanced at step 3 and the agent never reasoned again
+        (_steps(6, [0, 0, 0, 1, 1, 1], **GOOD_STEP), "gate_stuck"),
+        # ... it did, late but right: not stuck
+        (
+            _steps(
+                6,
+                [0, 0, 0, 1, 1, 1],
+                reasoned={0: True, 5: True},
+                subtask_ok={0: True, 5: True},
+                sketch_ok={0: True, 5: True},
+            ),
+            "action",
+        ),
+        (_steps(4), "gate_stuck"),  # never reasons at all
+        (_steps(4, **GOOD_STEP, acted={t: False for t in range(4)}), "gate_stuck"),  # never acts
+    ],
+)
+def test_attribute_failure(steps, cause):
+    assert attribute_failure(steps) == cause
+
+
+def test_attribute_failure_without_reasoning():
+    """A policy trained without reasoning (pi0 baseline) is not blamed for not reasoning."""
+    assert attribute_failure(_steps(4, [0, 0, 1, 1]), reasoning=False) == "action"
+    assert attribute_failure(_steps(4, acted={t: False for t in range(4)}), reasoning=False) == "gate_stuck"
+
+
+GT = Sketch(
+    boxes=((10, 10, 30, 30),), points=((20, 20),), star_points=((50, 40),), arrows=((20, 20, 50, 40),)
+)
+
+
+@pytest.mark.parametrize(
+    "sketch, on_target",
+    [
+        (GT, True),
+        (GT.replace(boxes=((12, 12, 32, 32),)), True),  # IoU 0.68
+        (GT.replace(boxes=((14, 14, 34, 34),)), False),  # IoU 0.47
+        (GT.replace(points=((20, 26),)), False),  # 6 px > 8 % of 64 px
+        (GT.replace(points=((20, 25),)), True),  # 5 px
+        (GT.replace(star_points=((50, 50),)), False),
+        (GT.replace(arrows=((20, 20, 40, 40),)), False),  # the arrow ends where the goal is not
+        (GT.replace(boxes=()), True),  # w/o box: the rest is judged
+        (Sketch(boxes=((10, 10, 30, 30),), arrows=((20, 20, 50, 40),)), True),  # w/o keypoint
+        (Sketch(rotations=(("z", "cw", (20, 20)),)), False),  # nothing to compare: off target
+        (None, False),
+    ],
+)
+def test_sketch_on_target(sketch, on_target):
+    assert sketch_on_target(sketch, GT, 64) is on_target
+
+
+def test_sketch_on_target_without_ground_truth():
+    assert sketch_on_target(GT, None, 64) is None
+
+
+def test_subtask_match_and_breakdown():
+    assert evaluate.same_subtask("Pick up  the red block.", "pick up the red block")
+    assert not evaluate.same_subtask(None, "pick up the red block")
+    assert not evaluate.same_subtask("pick up the blue block", "pick up the red block")
+    counts = evaluate.failure_breakdown([None, "action", "gate_stuck", "action"])
+    assert list(counts) == list(CAUSES) and counts["action"] == 2 and sum(counts.values()) == 3
+
+
+def test_ground_truth_sketcher_needs_the_ground_truth():
+    with pytest.raises(KeyError, match="gt_subtask"):
+        GroundTruthSketcher()(0, {"gt_sketch": GT}, GT)
+    assert GroundTruthSketcher()(0, {"gt_sketch": None, "gt_subtask": "x"}, GT) == (None, "x")
+
+
+# -- attribution in the closed loop -------------------------------------------------------------------------
+
+
+def test_attribution_in_the_closed_loop():
+    """A scripted agent over 5 envs: env 0 plans right, env 1 names the wrong subtask, env 2 draws off
+    target, env 3 never parses, env 4 never reasons. Then the ground truth replaces every plan."""
+    from tests.agent._scripted import scripted_policy
+
+    policy = scripted_policy()
+    S = policy.image_size
+    env = mjx_envs.make("place_a2b_left", image_width=S, image_height=S)
+    reset, observe, _ = evaluate.batched_env_fns(env)
+    n, seed = 5, 3
+    state = reset(evaluate.eval_keys(seed, n))
+    _, _, gt = jax.device_get(observe(state))
+    tvars = jax.device_get(state.info["task"])
+    texts, sketches = [], []
+    for b in range(n):
+        texts.append(env.subtask_text({k: v[b] for k, v in tvars.items()}, 0))
+        sketches.append(
+            sketch_gt.to_sketch(env, _integer_pixels({k: v[b] for k, v in gt.items()}))
+        )  # as trained
+    x1, y1, x2, y2 = sketches[2].boxes[0]
+    far = 0 if x1 > S / 2 else S - (x2 - x1) - 1  # the other half of the image
+    off = Sketch(boxes=((far, y1, far + x2 - x1, y2),), points=((far + (x2 - x1) / 2, (y1 + y2) / 2),))
+
+    def plan(subtask, sketch):
+        return format_reasoning("I see the blocks.", subtask, "the block is there", sketch)
+
+    def script():
+        gates = [[True, True, True, True, False], [False] * n]
+        garbage = ["no sketch here"] * 3  # the first attempt and both retries
+        policy.script(
+            gates,
+            {
+                0: [plan(texts[0], sketches[0])],
+                1: [plan("stack the cups", sketches[1])],
+                2: [plan(texts[2], off)],
+                3: garbage,
+            },
+        )
+
+    script()
+    m = evaluate.evaluate_agent(env, policy, n, seed, 2, chunk=n, progress=False)
+    assert m["failure_causes"] == [
+        "action",
+        "wrong_subtask",
+        "sketch_off_target",
+        "parse_failure",
+        "gate_stuck",
+    ]
+    assert m["failures"] == dict(zip(CAUSES, [1, 1, 1, 1, 1]))
+    assert m["attribution"]["point_tolerance_px"] == pytest.approx(0.08 * S)
+    assert 0 < m["parse_failure_rate"] <= 1
+    script()
+    m = evaluate.evaluate_agent(env, policy, n, seed, 2, hitl=GroundTruthSketcher(), chunk=n, progress=False)
+    assert m["failure_causes"] == ["action", "action", "action", "parse_failure", "gate_stuck"]
+    # every accepted plan is replaced (the GT sketch has unrounded coordinates): envs 0, 1 and 2
+    assert m["hitl"] == "GroundTruthSketcher" and m["hitl_corrections"] == 3
+    assert np.all(np.asarray(m["subtask_completion"]) == 0.0)  # 2 steps never finish a task

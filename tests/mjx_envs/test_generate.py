@@ -13,8 +13,9 @@ import pytest
 import mjx_envs
 from mjx_envs import generate, sketch_gt
 from mjx_envs.env import ACTION_DIM, PROPRIO_DIM
-from sketcher_jax.data import EpisodeReader, read_info
-from sketcher_jax.sketch import parse, validate
+from sketcher_jax.data import EpisodeReader, SampleBuilder, SampleConfig, read_info
+from sketcher_jax.sketch import box_iou, parse, validate
+from sketcher_jax.text import SequenceBuilder, Tokenizer, parse_reasoning
 
 TASK, N, SIZE, CHUNK, SEED = "place_a2b_left", 2, 32, 2, 3
 KW = dict(seed=SEED, image_size=SIZE, chunk=CHUNK, progress=False)
@@ -201,26 +202,62 @@ def test_rotation_reasoning_explains_the_turn():
     assert texts[0] in temporal and "turn it" in temporal
 
 
-def test_new_task_with_disturbances_marks_scene_changes():
-    """place_cups_on_plates with a disturbance in every episode: kept (the expert replanned and succeeded),
-    the disturbance step is the annotation's scene change and a reasoning step, texts name cups and plates."""
-    task = "place_cups_on_plates"
-    eps = generate.generate_episodes(task, N, **KW, disturb=1.0)
+@pytest.fixture(scope="module")
+def disturbed():
+    """place_cups_on_plates with a disturbance in every episode (kept: the expert replanned)."""
+    eps = generate.generate_episodes("place_cups_on_plates", N, **KW, disturb=1.0)
     assert len(eps) == N
+    return eps
+
+
+def test_new_task_with_disturbances_marks_scene_changes(disturbed):
+    """The disturbance step is the annotation's scene change and a reasoning step with a re-plan of its
+    own; texts name cups and plates."""
+    task = "place_cups_on_plates"
     env = generate.rollout_fns(task, SIZE, 1.0)[0]
     lo, hi = env.config.disturb_window
-    for ep in eps:
+    for ep in disturbed:
         ann = ep.annotation
         ann.check(ep.num_steps)
         assert len(ann.subtasks) == 2 and len(ann.scene_changes) == 1
         (d,) = ann.scene_changes
         assert lo <= d <= hi and d in ann.reasoning_steps()
+        (replan,) = ann.replans
+        assert replan.step == d and replan.temporal.strip() and "the plate nearest to it" in replan.spatial
         for s in ann.subtasks:
             assert " cup on the " in s.text and s.text.endswith(" plate")
             assert "the plate nearest to it" in s.spatial
             validate(parse(s.sketch), SIZE, SIZE)
     with pytest.raises(ValueError, match="disturb"):
         next(generate.iter_episodes(task, 1, seed=0, image_size=SIZE, disturb=2.0, progress=False))
+
+
+def test_replan_sketch_boxes_the_moved_object(disturbed):
+    """The re-plan sample's target box is where the disturbed object is at the scene-change frame (the
+    env's ground truth there, replayed with the same keys), which the subtask's start box no longer is;
+    the action samples after it act on that box."""
+    task = "place_cups_on_plates"
+    env, _, reset, step = generate.rollout_fns(task, SIZE, 1.0)
+    state, es = reset(generate._episode_keys(SEED, task, 0, N))
+    boxes = []
+    for _ in range(max(ep.annotation.scene_changes[0] for ep in disturbed) + 1):
+        state, es, rec = step(state, es)
+        boxes.append(np.asarray(rec["gt_bbox"]))
+    builder = SampleBuilder(
+        SequenceBuilder(Tokenizer(), max_len=448, tokens_per_image=16, action_tokens=5), SampleConfig(4)
+    )
+    for b, ep in enumerate(disturbed):
+        (d,) = ep.annotation.scene_changes
+        k = ep.annotation.subtask_at(d)
+        s = builder.reasoning(ep, d)
+        tokens = s["tokens"][s["loss_mask"]][1:-1]  # between <BOR> and <EOR>
+        box = parse_reasoning(builder.sequences.tokenizer.decode(tokens)).sketch.boxes[0]
+        gx1, gy1, gx2, gy2 = boxes[d][b]
+        x1, y1, x2, y2 = box  # whole pixels around the object (a ~5 px box at 32 px: IoU >= 0.5)
+        assert x1 <= gx1 and y1 <= gy1 and x2 >= gx2 and y2 >= gy2 and box_iou(box, boxes[d][b]) >= 0.5
+        assert box_iou(parse(ep.annotation.subtasks[k].sketch).boxes[0], boxes[d][b]) < 0.2
+        after = builder.action(ep, d + 1)
+        assert after["sketch/boxes"][0].tolist() == list(box)
 
 
 def test_episode_with_fewer_active_subtasks():

@@ -35,6 +35,7 @@ def config(dataset, **overrides):
     cfg.batch_size = 8  # one sample per fake CPU device (the subprocesses see the same 8 devices)
     cfg.log_every = 1
     cfg.checkpoint_every = 10
+    cfg.data.state_dims = synthetic.STATE_DIM  # the synthetic proprio has 5 dims (MJX's: 13, 6 seen)
     for k, v in overrides.items():
         node = cfg
         *parents, leaf = k.split(".")
@@ -75,7 +76,8 @@ def test_uninterrupted_run(reference):
         "mfu",
     ):
         assert key in last, key
-    assert "lr/vision" not in last  # frozen in stage 3
+    # tiny is trained from scratch: every tower learns, and each trained group's gradient is logged
+    assert all(f"{k}/vision" in last for k in ("lr", "grad_norm"))
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
     assert steps[-1] == STEPS and len(steps) <= 3
     for name in ("config.json", "model_config.json", "tokenizer.model", "norm_stats.json"):
@@ -97,6 +99,7 @@ def _start(dataset, workdir):
         "--config.batch_size=8",
         "--config.log_every=1",
         "--config.checkpoint_every=10",
+        f"--config.data.state_dims={synthetic.STATE_DIM}",
     ]
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
@@ -156,6 +159,7 @@ def test_corrupt_latest_checkpoint_falls_back(dataset, reference, tmp_path, capl
         ({"batch_size": 4}, "divide over the 8 data-parallel devices"),
         ({"data.max_len": 40}, "no room for text"),
         ({"data.max_len": 60}, "leaves only 7 text tokens"),
+        ({"data.state_dims": 6}, "data.state_dims=6 but the dataset's state has 5 dims"),
     ],
 )
 def test_config_errors(dataset, tmp_path, overrides, message):

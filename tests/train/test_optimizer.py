@@ -1,4 +1,5 @@
-"""Optimiser recipe: per-group learning rates, frozen groups without state, schedules, accumulation."""
+"""Optimiser recipe: per-group learning rates, frozen groups without state (and outside the clipping
+norm), schedules, accumulation."""
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,7 @@ def test_groups_cover_the_model(params):
 
 def test_stage3_vision_frozen_without_state(params):
     cfg = stage3.get_config("tiny")
+    cfg.optimizer.frozen = ("vision",)  # the pi0 recipe (from-scratch variants train every group)
     cfg.optimizer.warmup_fraction = 0.0
     tx, schedules = make_optimizer(cfg, total_steps=100)
     assert set(schedules) == {"llm", "expert"}
@@ -41,6 +43,22 @@ def test_stage3_vision_frozen_without_state(params):
     updates, _ = tx.update(grads, state, params)
     assert all(float(jnp.abs(u).max()) == 0 for u in jax.tree.leaves(updates["img"]))
     assert float(jnp.abs(updates["llm"]["input_embedding"]).max()) > 0
+
+
+def test_clipping_measures_trained_groups_only(params):
+    """A huge gradient on the frozen vision group leaves the trained groups' update unchanged (before
+    the fix it entered the global norm: the trained gradients were scaled down to Adam's eps)."""
+    cfg = stage3.get_config("tiny")
+    cfg.optimizer.frozen, cfg.optimizer.clip_norm, cfg.optimizer.warmup_fraction = ("vision",), 1.0, 0.0
+    tx, _ = make_optimizer(cfg, total_steps=10)
+    state = tx.init(params)
+    grads = jax.tree.map(jnp.ones_like, params)
+    huge = {**grads, "img": jax.tree.map(lambda g: 1e6 * g, grads["img"])}
+    plain, _ = tx.update(grads, state, params)
+    loud, _ = tx.update(huge, state, params)
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(loud)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(jnp.abs(plain["llm"]["input_embedding"]).max()) > 0
 
 
 def test_per_group_learning_rates(params):

@@ -1,6 +1,10 @@
-"""The jitted train step: augmentation + rendering inside the step, loss goes down, EMA, determinism."""
+"""The jitted train step: augmentation + rendering inside the step, loss goes down, EMA, determinism;
+frozen groups are not differentiated and do not enter the clipping norm; EMA once per applied update."""
+
+import functools
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,7 +15,7 @@ from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.text import SequenceBuilder, Tokenizer
 from tests.data import _synthetic as synthetic
 from train.optimizer import make_optimizer
-from train.step import StepConfig, augmented_batch, init_state, make_train_step
+from train.step import StepConfig, TrainState, augmented_batch, init_state, make_train_step
 
 B, L = 4, 200
 
@@ -55,10 +59,13 @@ def test_augmented_batch_renders_the_sketch_into_the_reference_slot(model):
 
 def test_train_step_learns_and_is_deterministic(model):
     cfg = stage3.get_config("tiny")
+    cfg.optimizer.frozen = ("vision",)
     cfg.optimizer.lr.llm = cfg.optimizer.lr.expert = 1e-3
     cfg.optimizer.warmup_fraction = 0.0
     tx, _ = make_optimizer(cfg, total_steps=40)
-    step = jax.jit(make_train_step(model, tx, StepConfig(ema_decay=0.9)), donate_argnums=0)
+    step = jax.jit(
+        make_train_step(model, tx, StepConfig(ema_decay=0.9, frozen=("vision",))), donate_argnums=0
+    )
     raw = jax.tree.map(jnp.asarray, raw_batch(model))
     losses = []
     state = init_state(model, tx, jax.random.key(0), ema=True)
@@ -78,3 +85,119 @@ def test_train_step_learns_and_is_deterministic(model):
         state2, m = step(state2, raw, jax.random.key(1))
         again.append(float(m["loss"]))
     assert again == losses[:3]
+
+
+# -- frozen groups and gradient accumulation -------------------------------------------------------------
+
+DECAY = 0.5
+
+
+class Probed:
+    """The tiny model with one extra parameter in the frozen vision group, `img/probe`, adding probe^2
+    to the loss: a frozen-group gradient as large as we like that must not touch the trained update."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def init(self, rng, probe: float):
+        params = self.model.init(rng)
+        return {**params, "img": {**params["img"], "probe": jnp.float32(probe)}}
+
+    def loss(self, params, batch, rng, weights):
+        img = {k: v for k, v in params["img"].items() if k != "probe"}
+        loss, metrics = self.model.loss({**params, "img": img}, batch, rng, weights)
+        loss = loss + params["img"]["probe"] ** 2
+        return loss, dict(metrics, loss=loss)
+
+
+@pytest.fixture(scope="module")
+def accumulating(model):
+    """(probed model, tx, jitted step): vision frozen, clipping on, 2 micro-steps per update, EMA."""
+    cfg = stage3.get_config("tiny")
+    cfg.optimizer.frozen, cfg.optimizer.clip_norm, cfg.optimizer.warmup_fraction = ("vision",), 1.0, 0.0
+    cfg.optimizer.lr.llm = cfg.optimizer.lr.expert = 1e-3
+    cfg.grad_accumulation = 2
+    tx, _ = make_optimizer(cfg, total_steps=10)
+    probed = Probed(model)
+    step = jax.jit(make_train_step(probed, tx, StepConfig(ema_decay=DECAY, frozen=("vision",))))
+    return probed, tx, step
+
+
+def _state(probed, tx, probe: float, ema_offset: float = 0.0) -> TrainState:
+    params = probed.init(jax.random.key(0), probe)
+    ema = jax.tree.map(lambda p: p + ema_offset, params)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), ema_params=ema)
+
+
+def test_frozen_gradient_neither_computed_nor_clipped(accumulating, model):
+    """A huge gradient on a frozen parameter leaves the trained groups' update and the logged norms
+    bitwise unchanged (before the fix it entered the clipping norm and shrank the update)."""
+    probed, tx, step = accumulating
+    raw = jax.tree.map(jnp.asarray, raw_batch(model))
+    runs = []
+    for probe in (0.0, 1e4):
+        state = _state(probed, tx, probe)
+        for _ in range(2):  # one applied update
+            state, m = step(state, raw, jax.random.key(1))
+        runs.append((state, m))
+    (a, ma), (b, mb) = runs
+    assert float(mb["loss"]) > 1e7  # the probe really is in the loss
+    moved = jax.tree.map(
+        lambda new, old: float(jnp.abs(new - old).max()), a.params, probed.init(jax.random.key(0), 0.0)
+    )
+    assert moved["llm"]["input_embedding"] > 0 and moved["action_out_proj"]["kernel"] > 0
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        if x.ndim:  # every array but the probe itself
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert set(ma) >= {"grad_norm", "grad_norm/llm", "grad_norm/expert"} and "grad_norm/vision" not in ma
+    for key in ("grad_norm", "grad_norm/llm", "grad_norm/expert"):
+        assert float(ma[key]) == float(mb[key]) and np.isfinite(float(ma[key]))
+    total = np.hypot(float(ma["grad_norm/llm"]), float(ma["grad_norm/expert"]))
+    assert float(ma["grad_norm"]) == pytest.approx(total, rel=1e-5)
+
+
+def test_ema_advances_once_per_applied_update(accumulating, model):
+    """k=2 accumulation: the EMA is unchanged after the 1st micro-step and, after the 2nd, equals one
+    incremental update toward the new params (before the fix it decayed on both: decay^2)."""
+    probed, tx, step = accumulating
+    raw = jax.tree.map(jnp.asarray, raw_batch(model))
+    state = _state(probed, tx, 0.0, ema_offset=1.0)  # an EMA away from the params, so each decay shows
+    ema0 = state.ema_params
+    state, _ = step(state, raw, jax.random.key(1))
+    for e, e0 in zip(jax.tree.leaves(state.ema_params), jax.tree.leaves(ema0)):
+        np.testing.assert_array_equal(np.asarray(e), np.asarray(e0))
+    state, _ = step(state, raw, jax.random.key(1))
+    want = jax.tree.map(lambda p, e: (1 - DECAY) * p + DECAY * e, state.params, ema0)
+    for e, w in zip(jax.tree.leaves(state.ema_params), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(e), np.asarray(w), rtol=1e-6, atol=1e-6)
+
+
+def _count(jaxpr, names: set[str]) -> int:
+    """Equations with a primitive in `names` in a jaxpr and every jaxpr nested in it (scan, remat, pjit)."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name in names
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    n += _count(sub.jaxpr, names)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    n += _count(sub, names)
+    return n
+
+
+def test_frozen_tower_has_no_backward_pass(model):
+    """The traced step with vision frozen holds fewer matmuls / convolutions than with vision trained:
+    the vision tower's backward pass is not built (before the fix both traced the same gradient)."""
+    raw = jax.tree.map(jnp.asarray, raw_batch(model))
+    counts = {}
+    for frozen in ((), ("vision",)):
+        cfg = stage3.get_config("tiny")
+        cfg.optimizer.frozen = frozen
+        tx, _ = make_optimizer(cfg, total_steps=10)
+        state = jax.eval_shape(functools.partial(init_state, model, tx, ema=False), jax.random.key(0))
+        jaxpr = jax.make_jaxpr(make_train_step(model, tx, StepConfig(frozen=frozen)))(
+            state, raw, jax.random.key(1)
+        )
+        counts[frozen] = _count(jaxpr.jaxpr, {"dot_general", "conv_general_dilated"})
+    assert 0 < counts[("vision",)] < counts[()]

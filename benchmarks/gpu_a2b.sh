@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# One device call (< 10 min on an H100): MJX data for place_a2b_left/right (+ held-out episodes), the full
+# model and the pi0-style baseline trained side by side on the one GPU, then closed-loop evaluation of
+# every row in parallel processes, open-loop diagnostics and a few MP4s. Everything lands in $OUT/a2b.tgz
+# (re-packed after every phase, so a cut-off call still brings back what finished).
+#   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
+#   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
+set -uo pipefail
+export XLA_PYTHON_CLIENT_PREALLOCATE=false TF_CPP_MIN_LOG_LEVEL=2
+VARIANT=${VARIANT:-small} SIZE=${SIZE:-112} EPISODES=${EPISODES:-1000} HELDOUT=${HELDOUT:-32}
+STEPS=${STEPS:-3000} ENVS=${ENVS:-128} REPLAN=${REPLAN:-3}
+BUDGET=${BUDGET:-600} END=${END:-$(( BUDGET - 35 ))} TRAIN_END=${TRAIN_END:-$(( END - 195 ))}  # seconds from start
+read -ra TASKS <<< "${TASKS:-place_a2b_left place_a2b_right}"
+T0=$(date +%s) R=/tmp/a2b
+O=$R/o; mkdir -p $R/data $O "$OUT"
+left() { local s=$(( $1 - ($(date +%s) - T0) )); echo $(( s > 5 ? s : 5 )); }
+el() { echo "[$(( $(date +%s) - T0 )) s] $*" | tee -a $O/phases.log; tar czf "$OUT/a2b.tgz" -C $R o 2>/dev/null; }
+
+el "data: ${TASKS[*]} x $EPISODES train + $HELDOUT held-out episodes at $SIZE px"
+for t in "${TASKS[@]}"; do
+  python -m mjx_envs.generate --task $t --episodes $EPISODES --out $R/data/$t --image-size $SIZE --chunk 200 \
+    --no-progress > $O/gen_$t.log 2>&1 &
+  python -m mjx_envs.generate --task $t --episodes $HELDOUT --out $R/data/heldout_$t --image-size $SIZE \
+    --seed 7 --chunk 200 --no-progress > $O/gen_heldout_$t.log 2>&1 &
+done
+wait
+python - "$R/data" "${TASKS[@]}" <<'EOF'
+import sys
+from sketcher_jax.data import EpisodeReader, write_dataset
+root, tasks = sys.argv[1], sys.argv[2:]
+readers = [EpisodeReader(f"{root}/{t}") for t in tasks]
+info = write_dataset(f"{root}/train", (r[i] for r in readers for i in range(len(r))), name="a2b")
+print("merged", info["num_episodes"], "episodes")
+EOF
+
+el "train: full and pi0_baseline side by side ($STEPS steps, stopped at $TRAIN_END s)"
+train() {  # $1 = row name, rest = config overrides
+  timeout -s TERM $(left $TRAIN_END) python -m train.main --config configs/stage3.py:$VARIANT --workdir $R/$1 \
+    --config.data.path=$R/data/train --config.num_train_steps=$STEPS --config.log_every=100 \
+    --config.checkpoint_every=100000 --config.tensorboard=False --config.data.episode_cache=1000 "${@:2}" \
+    > $O/train_$1.log 2>&1
+  echo "train $1 exit $?" >> $O/phases.log; cp $R/$1/metrics.jsonl $O/metrics_$1.jsonl
+  python -m train.export --workdir $R/$1 --out $R/$1/export --overwrite > $O/export_$1.log 2>&1
+}
+train full & train pi0_baseline --config.data.reasoning=False &
+wait
+
+el "eval: $ENVS held-out envs per task and row"
+ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
+  timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
+    --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${@:4}" > $O/eval_$1_$3.log 2>&1
+}
+for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison on the others
+  ev full full $t --video $O/video --video-envs 2 &
+  ev gt_upper full $t --hitl gt &
+  ev pi0_baseline pi0_baseline $t &
+  [ $t = ${TASKS[0]} ] || continue
+  ev full_replan$REPLAN full $t --replan-every $REPLAN &
+  ev no_sketch_eval full $t --ablate no_sketch &
+  ev hitl_oracle full $t --hitl oracle &
+done
+diagnose() {  # $1 = run, $2 = dataset name: open-loop report (held-out vs training episodes)
+  timeout -s INT $(left $END) python - $R $1 $2 > $O/diagnostics_$1_$2.txt 2>&1 <<'EOF'
+import json, sys
+from sketcher_jax.agent import Policy, format_report, open_loop_report
+root, run, data = sys.argv[1:]
+report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{data}", num_samples=64, seed=0)
+print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
+EOF
+}
+diagnose full heldout_${TASKS[0]} & diagnose full ${TASKS[0]} &
+wait
+head -n 12 $O/diagnostics_*.txt
+python - $O <<'EOF'
+import glob, json, sys
+for f in sorted(glob.glob(f"{sys.argv[1]}/eval_*.json")):
+    m = json.load(open(f))
+    keys = ("success_rate", "success_ci95", "subtask_completion", "failures", "parse_failures", "fallbacks",
+            "reasoning_calls_per_episode")
+    print(f.rsplit("/", 1)[-1], {k: m.get(k) for k in keys})
+    if "open_loop" in m:
+        print(json.dumps(m["open_loop"], indent=None)[:3000])
+EOF
+el done

@@ -1,0 +1,327 @@
+"""Open-loop diagnostics of a policy on held-out episodes, with teacher forcing.
+
+Why: a closed-loop failure can come from grounding (the sketch misses the object), from acting (the
+chunk misses although the sketch is right), from the gate, or from the conversion between model and
+env (normalisation, padding, chunk offsets). These numbers tell them apart (issue 14):
+
+  action     mean absolute error of the predicted chunk against the expert's, per env action dim in
+             report units (`ACTION_UNITS`: mm, deg, gripper), at action samples. The memory is the
+             ground truth (history, subtask and sketch of the last plan, drawn on its reference view,
+             as training shows it) and the gate is forced to act.
+  reasoning  at reasoning samples, with the memory of the plans before: how often the gate reasons,
+             and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
+             rejects), the subtask text's exact-match rate and the sketch's box IoU and point / star
+             errors (px, `data.annotate.compare_sketches`) against the plan's ground truth.
+  swap       how far the predicted chunk moves (mean abs) when the base view, the sketch (reference
+             view + sketch arrays) or the state comes from a sample of another episode, with the same
+             flow noise and every other input unchanged, next to how far the expert chunks of the two
+             samples are apart. A policy that reads the images and the sketch moves by a large part of
+             that spread when they change; one that copies proprio moves with the state only.
+
+Inputs are built with `Policy` (`prompt`, `sketch_fields`, `batch`, `model_state` inside it), in the
+model's frame, as `SketchAgent` builds them for an env rendered at the policy's image size; chunks go
+back to env units with `Policy.env_actions` and the proprio state they were predicted from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Iterator, Sequence
+
+import jax
+import numpy as np
+
+from sketcher_jax.agent.policy import Policy
+from sketcher_jax.data.annotate import compare_sketches
+from sketcher_jax.data.episodes import Episode, EpisodeReader
+from sketcher_jax.data.samples import Plan, SampleBuilder, SampleConfig, resize
+from sketcher_jax.sketch import Sketch, SketchError, validate
+from sketcher_jax.text import decode_generation
+
+# Report name and scale of each env action dim: MJX's `ACTION_LAYOUT` (x, y, z in m, yaw in rad, gripper).
+ACTION_UNITS: tuple[tuple[str, float], ...] = (
+    ("x_mm", 1e3),
+    ("y_mm", 1e3),
+    ("z_mm", 1e3),
+    ("yaw_deg", 180.0 / math.pi),
+    ("gripper", 1.0),
+)
+SWAPS = ("base_view", "sketch", "state")
+
+
+def policy_samples(policy: Policy) -> SampleBuilder:
+    """The `SampleBuilder` of the samples `policy` was trained on: its frame, sequence layout, state /
+    action transform, norm stats and ablation."""
+    config = SampleConfig(
+        policy.horizon,
+        image_size=policy.image_size,
+        action_dim=policy.model.config.action_dim,
+        sketch_spec=policy.sketch_spec,
+        norm_mode=policy.norm_mode,
+        io=policy.io,
+        ablation=policy.ablation,
+    )
+    return SampleBuilder(policy.sequences, config, policy.norm_stats)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Moment:
+    """What the agent sees and holds at one step of an episode, in the model's frame (S x S)."""
+
+    episode: int
+    base: np.ndarray  # u8[S, S, 3]
+    wrist: np.ndarray  # u8[S, S, 3]
+    reference: np.ndarray  # u8[S, S, 3] view the sketch is drawn on (zeros without one)
+    sketch: Sketch | None  # None: the sketch image slot is masked
+    prompt: dict[str, np.ndarray]  # Policy.prompt of the memory
+    state: np.ndarray  # f32[P] env proprio
+    expert: np.ndarray  # f32[n, A] the expert's env actions from this step, n <= H
+    target: tuple[str, Sketch] | None = None  # reasoning samples: the plan's subtask text and sketch
+
+
+def _moment(
+    policy: Policy,
+    builder: SampleBuilder,
+    ep: Episode,
+    e: int,
+    t: int,
+    memory: Plan | None,
+    first: Plan | None,
+    target: Plan | None = None,
+) -> _Moment:
+    """Step t of episode e with the agent holding plan `memory` (None: nothing planned yet)."""
+    ab, S = policy.ablation, policy.image_size
+    texts = [s.text for s in ep.annotation.subtasks] if ep.annotation is not None else []
+    shown = first if ab.task_level_sketch and memory is not None else memory
+    has = shown is not None and ab.sketch_image  # trained without the sketch image: always masked
+    base = resize(ep.base_rgb[t], S)
+    return _Moment(
+        episode=e,
+        base=base,
+        wrist=resize(ep.wrist_rgb[t], S),
+        reference=resize(ep.base_rgb[shown.reference], S) if has else np.zeros_like(base),
+        sketch=builder.model_sketch(ep, shown.sketch) if has else None,
+        prompt=policy.prompt(
+            ep.language_instruction,
+            texts[: memory.subtask] if memory is not None else [],
+            texts[memory.subtask] if memory is not None else None,
+        ),
+        state=ep.state[t],
+        expert=ep.action[t : t + policy.horizon],
+        target=(texts[target.subtask], builder.model_sketch(ep, target.sketch)) if target else None,
+    )
+
+
+def _index(episodes: Sequence[Episode] | EpisodeReader) -> list[tuple[int, list[int]]]:
+    """(num_steps, annotated reasoning steps) per episode; a dataset's from its index, unread."""
+    if isinstance(episodes, EpisodeReader):
+        return [
+            (int(e["num_steps"]), [int(t) for t in e.get("reasoning_steps", [])])
+            for e in episodes.info["episodes"]
+        ]
+    return [(ep.num_steps, ep.annotation.reasoning_steps() if ep.annotation else []) for ep in episodes]
+
+
+def _choose(rng: np.random.Generator, refs: list[tuple[int, int]], n: int) -> list[tuple[int, int]]:
+    """Up to n of the (episode, step) refs, drawn without replacement, in (episode, step) order."""
+    if len(refs) <= n:
+        return refs
+    return [refs[i] for i in np.sort(rng.choice(len(refs), n, replace=False))]
+
+
+def _batches(items: list, size: int) -> Iterator[tuple[int, list, int]]:
+    """(batch index, `size` items, number of real ones) over `items`; the last batch repeats its last
+    item, so every call has one shape (one compilation)."""
+    for b, i in enumerate(range(0, len(items), size)):
+        rows = items[i : i + size]
+        yield b, rows + [rows[-1]] * (size - len(rows)), len(rows)
+
+
+def _inputs(policy: Policy, rows: list[_Moment]) -> dict[str, np.ndarray]:
+    S = policy.image_size
+    return policy.batch(
+        np.stack([m.base for m in rows]),
+        np.stack([m.wrist for m in rows]),
+        np.stack([m.reference for m in rows]),
+        np.array([m.sketch is not None for m in rows]),
+        [policy.sketch_fields(m.sketch, S, S) for m in rows],
+        [m.prompt for m in rows],
+        np.stack([m.state for m in rows]),
+    )
+
+
+def _chunks(policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int) -> np.ndarray:
+    """Model-space chunks f32[N, H, action_dim] with the gate forced to act. Batch b draws its flow
+    noise from fold_in(key, b): two moment lists of one length get the same noise row by row."""
+    out = []
+    for b, rows, n in _batches(moments, batch_size):
+        force = np.ones(len(rows), bool)
+        cache, _, _, state = policy.decide(policy.params, _inputs(policy, rows), force)
+        out.append(np.asarray(policy.act(policy.params, cache, state, jax.random.fold_in(key, b)))[:n])
+    return np.concatenate(out)
+
+
+def _mean(values) -> float | None:
+    """Mean of the finite values, None when there are none (JSON-safe)."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None
+
+
+def _per_dim(abs_rows: np.ndarray, units) -> dict[str, float]:
+    """Mean of abs differences f32[N, A] per dim, in report units."""
+    return {name: float(abs_rows[:, d].mean() * s) for d, (name, s) in enumerate(units)}
+
+
+def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int) -> dict:
+    """Gate and greedy-reasoning scores at reasoning samples (see the module docstring)."""
+    bor, S = policy.model.config.bor_id, policy.image_size
+    reasons, failures, exact, scores = [], 0, [], []
+    for b, rows, n in _batches(moments, batch_size):
+        cache, logits, gate, _ = policy.decide(
+            policy.params, _inputs(policy, rows), np.zeros(len(rows), bool)
+        )
+        active = np.asarray(gate) == bor
+        greedy = np.zeros(len(rows), np.float32)
+        tokens, lengths = policy.reason(
+            policy.params, cache, logits, jax.random.fold_in(key, b), active, greedy
+        )
+        tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+        reasons.extend(active[:n])
+        for i in np.flatnonzero(active[:n]):
+            text, truth = rows[i].target
+            try:  # the agent's acceptance test (`SketchAgent._reason`, AgentConfig.clip_sketch)
+                r = decode_generation(policy.tokenizer, tokens[i, : lengths[i]])
+                sketch = policy.ablation.keep(validate(r.sketch, S, S, spec=policy.sketch_spec, clip=True))
+            except SketchError:
+                failures += 1
+                exact.append(False)
+                continue
+            exact.append(r.subtask == text)
+            scores.append(compare_sketches(sketch, truth))
+    decoded = len(exact)
+    return {
+        "n": len(moments),
+        "gate_reason_rate": _mean(reasons),
+        "decoded": decoded,
+        "parse_failure_rate": failures / decoded if decoded else None,
+        "subtask_exact_match": _mean(exact),
+        "box_iou": _mean([s.box_iou for s in scores]),
+        "point_error_px": _mean([s.point_error for s in scores]),
+        "star_error_px": _mean([s.star_error for s in scores]),
+    }
+
+
+def _swap(
+    policy: Policy,
+    moments: list[_Moment],
+    env: np.ndarray,
+    key: jax.Array,
+    batch_size: int,
+    rng: np.random.Generator,
+    units,
+) -> dict | None:
+    """Chunk movement per swapped input and the expert spread over the same pairs; None with fewer
+    than two episodes. `env` f32[N, H, A]: the unswapped chunks, predicted with `key`."""
+    episodes = np.array([m.episode for m in moments])
+    if len(set(episodes)) < 2:
+        return None
+    partner = [moments[rng.choice(np.flatnonzero(episodes != e))] for e in episodes]
+    variants = {
+        "base_view": [dataclasses.replace(m, base=p.base) for m, p in zip(moments, partner)],
+        "sketch": [
+            dataclasses.replace(m, reference=p.reference, sketch=p.sketch) for m, p in zip(moments, partner)
+        ],
+        "state": [dataclasses.replace(m, state=p.state) for m, p in zip(moments, partner)],
+    }
+    A, states = env.shape[-1], np.stack([m.state for m in moments])
+    out = {"n": len(moments)}
+    for name, swapped in variants.items():
+        # Back to env units from the original state: what moves is the model's output, not the offset.
+        moved = policy.env_actions(_chunks(policy, swapped, key, batch_size), A, states)
+        out[name] = _per_dim(np.abs(moved - env).reshape(-1, A), units)
+    spread = [np.abs(m.expert[: len(p.expert)] - p.expert[: len(m.expert)]) for m, p in zip(moments, partner)]
+    out["expert_spread"] = _per_dim(np.concatenate(spread), units)
+    return out
+
+
+def open_loop_report(
+    policy: Policy,
+    episodes: str | os.PathLike | Sequence[Episode],
+    *,
+    num_samples: int = 64,
+    seed: int = 0,
+    batch_size: int = 8,
+    units: Sequence[tuple[str, float]] = ACTION_UNITS,
+) -> dict:
+    """Open-loop diagnostics (module docstring) of `policy` on held-out `episodes` (a dataset directory
+    or episodes): up to `num_samples` action samples (error and swaps) and reasoning samples, drawn
+    with `seed`, run `batch_size` at a time. `units`: report name and scale of each env action dim."""
+    if num_samples < 1 or batch_size < 1:
+        raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
+    if isinstance(episodes, (str, os.PathLike)):
+        episodes = EpisodeReader(episodes)
+    index = _index(episodes)
+    if not index:
+        raise ValueError("open_loop_report needs at least one episode")
+    rng = np.random.default_rng(seed)
+    acts = _choose(rng, [(e, t) for e, (T, _) in enumerate(index) for t in range(T)], num_samples)
+    reas = _choose(rng, [(e, t) for e, (_, steps) in enumerate(index) for t in steps], num_samples)
+    builder, wanted = policy_samples(policy), set(reas)
+    action, reasoning = [], []
+    for e in sorted({e for e, _ in acts} | {e for e, _ in reas}):
+        ep = episodes[e]
+        if ep.action.shape[1] != len(units):
+            raise ValueError(
+                f"episode {e} has {ep.action.shape[1]} action dims, `units` names {len(units)}: {units}"
+            )
+        plans = builder.agent_plans(ep)
+        first = plans[0] if plans else None
+        for t in (t for i, t in acts if i == e):
+            held = [p for p in plans if p.step <= t]
+            action.append(_moment(policy, builder, ep, e, t, held[-1] if held else None, first))
+        for i, p in enumerate(plans):
+            if (e, p.step) in wanted:  # steps the policy's ablation plans nothing at are skipped
+                memory = plans[i - 1] if i else None
+                reasoning.append(_moment(policy, builder, ep, e, p.step, memory, first, target=p))
+    k_act, k_reason = jax.random.split(jax.random.key(seed))
+    A, states = len(units), np.stack([m.state for m in action])
+    env = policy.env_actions(_chunks(policy, action, k_act, batch_size), A, states)
+    errors = np.concatenate([np.abs(c[: len(m.expert)] - m.expert) for c, m in zip(env, action)])
+    return {
+        "num_episodes": len(index),
+        "units": [name for name, _ in units],
+        "action": {"n": len(action), "mae": _per_dim(errors, units)},
+        "reasoning": _reasoning(policy, reasoning, k_reason, batch_size),
+        "swap": _swap(policy, action, env, k_act, batch_size, rng, units),
+    }
+
+
+def format_report(d: dict) -> str:
+    """`open_loop_report`'s dict as a table (printed with every evaluation)."""
+
+    def num(v, width: int = 9, digits: int = 2) -> str:
+        return f"{'-':>{width}}" if v is None else f"{v:>{width}.{digits}f}"
+
+    units = d["units"]
+    rows = [("chunk error", d["action"]["mae"])]
+    if d["swap"] is not None:
+        rows += [(f"swap {name.replace('_', ' ')}", d["swap"][name]) for name in SWAPS]
+        rows.append(("expert spread", d["swap"]["expert_spread"]))
+    swap_n = d["swap"]["n"] if d["swap"] is not None else 0
+    lines = [
+        f"open loop, teacher forcing, {d['num_episodes']} episodes: {d['action']['n']} action samples "
+        f"(chunk error = mean abs vs the expert; swaps move the chunk, mean abs over {swap_n} pairs)",
+        f"{'':<18}" + "".join(f"{u:>9}" for u in units),
+        *(f"{name:<18}" + "".join(num(v[u]) for u in units) for name, v in rows),
+    ]
+    r = d["reasoning"]
+    lines.append(
+        f"reasoning: {r['n']} samples, gate reasons {num(r['gate_reason_rate'], 0)}; "
+        f"{r['decoded']} decoded: parse failures {num(r['parse_failure_rate'], 0)}, "
+        f"subtask exact {num(r['subtask_exact_match'], 0)}, box IoU {num(r['box_iou'], 0)}, "
+        f"point error {num(r['point_error_px'], 0, 1)} px, star error {num(r['star_error_px'], 0, 1)} px"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,166 @@
+"""Open-loop diagnostics: the model <-> env conversion reproduces the expert, the report's mechanics
+(teacher-forced inputs, shared flow noise in the swaps, reasoning scores) on a random `tiny` policy."""
+
+import copy
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from configs import stage3
+from sketcher_jax.agent import Policy, format_report, open_loop_report
+from sketcher_jax.agent.diagnostics import ACTION_UNITS, SWAPS, policy_samples
+from sketcher_jax.data import (
+    EpisodeReader,
+    PolicyIO,
+    SampleBuilder,
+    SampleConfig,
+    policy_norm_stats,
+    write_dataset,
+)
+from sketcher_jax.data.samples import Ablation
+from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.text import Tokenizer
+from tests.data import _synthetic as synthetic
+
+PROPRIO, ACTION = 13, 5  # MJX: qpos x, y, z, yaw, fingers, their qvel, gripper command; x, y, z, yaw, gripper
+BATCH = 4
+
+
+def mjx_like(seed: int):
+    """A synthetic episode (32 px, two subtasks, a scene change) with MJX-shaped state and actions."""
+    ep = synthetic.episode(seed)
+    rng = np.random.default_rng(seed)
+    T = ep.num_steps
+    state = np.concatenate(
+        [rng.uniform(-0.3, 0.3, (T, 4)), rng.uniform(0, 0.04, (T, 2)), rng.normal(size=(T, 7))], 1
+    )
+    action = np.concatenate([state[:, :4] + rng.normal(0, 0.02, (T, 4)), (ep.action[:, -1:] + 1) / 2], 1)
+    return ep.replace(state=state.astype(np.float32), action=action.astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """(random tiny policy with the stage-3 state/action transform and the model-space norm stats of
+    the dataset, the dataset directory, its episodes); as `train.main` and `Policy.load` build them."""
+    data = tmp_path_factory.mktemp("diagnostics") / "data"
+    episodes = [mjx_like(seed) for seed in range(3)]
+    write_dataset(data, episodes)
+    cfg = stage3.get_config("tiny")
+    io = PolicyIO.from_config(cfg.data)
+    model = SketcherModel(get_model_config("tiny"))
+    stats = policy_norm_stats(EpisodeReader(data), io, model.config.action_horizon)
+    params = model.init(jax.random.key(0))
+    policy = Policy(model, params, Tokenizer(), max_len=cfg.data.max_len, norm_stats=stats, io=io)
+    return policy, data, episodes
+
+
+def test_expert_chunk_round_trips_through_the_agent_conversion(setup):
+    """The expert's normalised chunk of every training action sample, mapped back by the agent's
+    `Policy.env_actions` from the state it was taken at, is the expert's env chunk; the sample's state
+    is the agent's `Policy.model_state`. Samples are built as `train.main` builds them."""
+    policy, data, episodes = setup
+    c = policy.model.config
+    io = PolicyIO.from_config(stage3.get_config("tiny").data)
+    assert io.delta_action_dims > 0 and io.state_dims is not None  # the transform really is exercised
+    samples = SampleConfig(c.action_horizon, image_size=c.vision.image_size, action_dim=c.action_dim, io=io)
+    stats = policy_norm_stats(EpisodeReader(data), io, c.action_horizon)
+    builder = SampleBuilder(policy.sequences, samples, stats)
+    for ep in episodes:
+        rows = [builder.action(ep, t) for t in range(ep.num_steps)]
+        chunks = np.stack([r["actions"] for r in rows])
+        mask = np.stack([r["action_mask"] for r in rows])
+        assert np.all(chunks[..., ACTION:] == 0) and not mask[..., ACTION:].any()
+        env = policy.env_actions(chunks, ACTION, ep.state)
+        for t in range(ep.num_steps):
+            n = int(mask[t, :, 0].sum())
+            assert n == min(c.action_horizon, ep.num_steps - t)
+            np.testing.assert_allclose(env[t, :n], ep.action[t : t + n], rtol=0, atol=2e-6)
+        np.testing.assert_allclose(
+            policy.model_state(ep.state), np.stack([r["state"] for r in rows]), atol=1e-6
+        )
+
+
+@pytest.fixture(scope="module")
+def report(setup):
+    policy, data, _ = setup
+    return open_loop_report(policy, data, num_samples=8, seed=0, batch_size=BATCH)
+
+
+def test_report_fields_and_table(setup, report):
+    units = [name for name, _ in ACTION_UNITS]
+    assert report["num_episodes"] == 3 and report["units"] == units
+    assert report["action"]["n"] == 8
+    assert all(v > 0 and np.isfinite(v) for v in report["action"]["mae"].values())
+    r = report["reasoning"]
+    assert r["n"] == 8 and 0 <= r["gate_reason_rate"] <= 1 and r["decoded"] <= r["n"]
+    swap = report["swap"]
+    assert swap["n"] == 8 and set(swap) == {"n", *SWAPS, "expert_spread"}
+    assert swap["expert_spread"]["x_mm"] > 0
+    assert all(v >= 0 for name in SWAPS for v in swap[name].values())
+    assert json.loads(json.dumps(report)) == report
+    table = format_report(report)
+    assert "swap sketch" in table and "expert spread" in table and "x_mm" in table and "reasoning:" in table
+    again = open_loop_report(setup[0], setup[2], num_samples=8, seed=0, batch_size=BATCH)
+    assert again == report  # a dataset directory or its episodes; fixed seeds: the same report
+
+
+def test_swaps_share_the_flow_noise(setup):
+    """Trained without the sketch image, the agent masks it: swapping the sketch changes no input, and
+    with the same flow noise the chunk does not move at all."""
+    policy = copy.copy(setup[0])  # shares the compiled calls
+    policy.ablation = Ablation(sketch_image=False)
+    swap = open_loop_report(policy, setup[2], num_samples=BATCH, seed=1, batch_size=BATCH)["swap"]
+    assert all(v == 0.0 for v in swap["sketch"].values())
+    assert swap["base_view"]["x_mm"] > 0 and swap["state"]["x_mm"] > 0
+
+
+def scripted(policy: Policy, texts: list[str]) -> Policy:
+    """`policy` whose gate always reasons and whose reasoning, row by row over the batches of the report
+    (the last one padded with its last row), decodes to `texts`."""
+    out = copy.copy(policy)
+    padded = texts + [texts[-1]] * (-len(texts) % BATCH)
+    calls = iter(range(len(padded) // BATCH))
+    real_decide, tok = policy.decide, policy.tokenizer
+
+    def decide(params, batch, force):
+        cache, logits, gate, state = real_decide(params, batch, force)
+        return cache, logits, np.where(force, gate, policy.model.config.bor_id), state
+
+    def reason(params, cache, logits, rng, active, temperature):
+        b = next(calls)
+        tokens = np.full((BATCH, policy.max_reasoning_tokens), tok.pad_id, np.int32)
+        lengths = np.zeros(BATCH, np.int32)
+        for i, text in enumerate(padded[b * BATCH : (b + 1) * BATCH]):
+            ids = [*tok.encode(text), tok.eor_id]
+            tokens[i, : len(ids)], lengths[i] = ids, len(ids)
+        return tokens, lengths
+
+    out.decide, out.reason = decide, reason
+    return out
+
+
+def test_reasoning_scores(setup):
+    """Reasoning that writes the plans' targets scores exact match and box IoU 1 with zero point errors;
+    text without a sketch is a parse failure on every sample."""
+    policy, _, episodes = setup
+    builder = policy_samples(policy)
+    targets = []
+    for ep in episodes:  # every reasoning sample, in (episode, step) order as the report takes them
+        for p in builder.agent_plans(ep):
+            text = ep.annotation.subtasks[p.subtask].text
+            targets.append(
+                policy.ablation.target(p.temporal, text, p.spatial, builder.model_sketch(ep, p.sketch))
+            )
+    n = len(targets)
+    good = open_loop_report(scripted(policy, targets), episodes, num_samples=n, batch_size=BATCH)["reasoning"]
+    assert good["n"] == good["decoded"] == n and good["gate_reason_rate"] == 1.0
+    assert good["parse_failure_rate"] == 0.0 and good["subtask_exact_match"] == 1.0
+    assert good["box_iou"] == pytest.approx(1.0) and good["point_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["star_error_px"] == pytest.approx(0.0, abs=1e-6)
+    bad = open_loop_report(
+        scripted(policy, ["Subtask: wave."] * n), episodes, num_samples=n, batch_size=BATCH
+    )
+    r = bad["reasoning"]
+    assert r["parse_failure_rate"] == 1.0 and r["subtask_exact_match"] == 0.0 and r["box_iou"] is None
