@@ -93,7 +93,8 @@ class _Running:
         self.reservoir: np.ndarray | None = None
 
     def add(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+        x = np.asarray(x, np.float64)
+        x = x.reshape(int(np.prod(x.shape[:-1])), x.shape[-1])  # also for 0 dims (a policy without state)
         if self.s is None:
             self.s, self.s2 = np.zeros(x.shape[1]), np.zeros(x.shape[1])
             self.reservoir = np.zeros((0, x.shape[1]))
