@@ -12,11 +12,12 @@ env (normalisation, padding, chunk offsets). These numbers tell them apart (issu
              and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
              rejects), the subtask text's exact-match rate and the sketch's box IoU and point / star
              errors (px, `data.annotate.compare_sketches`) against the plan's ground truth.
-  swap       how far the predicted chunk moves (mean abs) when the base view, the sketch (reference
-             view + sketch arrays) or the state comes from a sample of another episode, with the same
-             flow noise and every other input unchanged, next to how far the expert chunks of the two
-             samples are apart. A policy that reads the images and the sketch moves by a large part of
-             that spread when they change; one that copies proprio moves with the state only.
+  swap       how far the predicted chunk moves (mean abs) when the base view, the wrist view, the
+             sketch (reference view + sketch arrays) or the state comes from a sample of another episode,
+             with the same flow noise and every other input unchanged, next to how far the expert
+             chunks of the two samples are apart. A policy that reads the images and the sketch moves
+             by a large part of that spread when they change; one that copies proprio moves with the
+             state only.
 
 Inputs are built with `Policy` (`prompt`, `sketch_fields`, `batch`, `model_state` inside it), in the
 model's frame, as `SketchAgent` builds them for an env rendered at the policy's image size; chunks go
@@ -48,7 +49,7 @@ ACTION_UNITS: tuple[tuple[str, float], ...] = (
     ("yaw_deg", 180.0 / math.pi),
     ("gripper", 1.0),
 )
-SWAPS = ("base_view", "sketch", "state")
+SWAPS = ("base_view", "wrist_view", "sketch", "state")
 
 
 def policy_samples(policy: Policy) -> SampleBuilder:
@@ -231,6 +232,7 @@ def _swap(
     partner = [moments[rng.choice(np.flatnonzero(episodes != e))] for e in episodes]
     variants = {
         "base_view": [dataclasses.replace(m, base=p.base) for m, p in zip(moments, partner)],
+        "wrist_view": [dataclasses.replace(m, wrist=p.wrist) for m, p in zip(moments, partner)],
         "sketch": [
             dataclasses.replace(m, reference=p.reference, sketch=p.sketch) for m, p in zip(moments, partner)
         ],

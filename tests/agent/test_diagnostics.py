@@ -113,7 +113,7 @@ def test_swaps_share_the_flow_noise(setup):
     policy.ablation = Ablation(sketch_image=False)
     swap = open_loop_report(policy, setup[2], num_samples=BATCH, seed=1, batch_size=BATCH)["swap"]
     assert all(v == 0.0 for v in swap["sketch"].values())
-    assert swap["base_view"]["x_mm"] > 0 and swap["state"]["x_mm"] > 0
+    assert all(swap[k]["x_mm"] > 0 for k in ("base_view", "wrist_view", "state"))
 
 
 def scripted(policy: Policy, texts: list[str]) -> Policy:
