@@ -131,6 +131,20 @@ class Replan:
         )
 
 
+def _check_plan_text(plan, fields: tuple[str, ...], where: str) -> None:
+    """A subtask's or re-plan's text fields are single lines and its sketch parses (DatasetError names
+    `where`)."""
+    from sketcher_jax.sketch import SketchError, parse
+
+    for name in fields:
+        if "\n" in getattr(plan, name) or "\r" in getattr(plan, name):
+            raise DatasetError(f"{where}: {name} must be a single line")
+    try:
+        parse(plan.sketch)
+    except SketchError as e:
+        raise DatasetError(f"{where}: bad sketch JSON: {e}") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class Annotation:
     """Subtasks in step order (non-overlapping), scene-change steps (re-planning points) and the
@@ -172,8 +186,6 @@ class Annotation:
         """Raises `DatasetError` unless subtasks are ordered, non-empty, within [0, num_steps), with
         parseable sketches and single-line texts, scene changes are valid steps, and every re-plan sits on
         a scene change that is not a subtask start (one per step, parseable sketch, single-line texts)."""
-        from sketcher_jax.sketch import SketchError, parse
-
         prev_end = 0
         for i, s in enumerate(self.subtasks):
             if not 0 <= s.start < s.end <= num_steps:
@@ -186,13 +198,7 @@ class Annotation:
                 raise DatasetError(f"subtask {i}: keyframe {s.keyframe} outside [0, {num_steps})")
             if not s.text.strip():
                 raise DatasetError(f"subtask {i}: empty text")
-            for name in ("text", "temporal", "spatial"):
-                if "\n" in getattr(s, name) or "\r" in getattr(s, name):
-                    raise DatasetError(f"subtask {i}: {name} must be a single line")
-            try:
-                parse(s.sketch)
-            except SketchError as e:
-                raise DatasetError(f"subtask {i}: bad sketch JSON: {e}") from None
+            _check_plan_text(s, ("text", "temporal", "spatial"), f"subtask {i}")
             prev_end = s.end
         for s in self.scene_changes:
             if not 0 <= s < num_steps:
@@ -210,13 +216,7 @@ class Annotation:
                 raise DatasetError(
                     f"re-plan at step {r.step}: a subtask starts there (its plan is the subtask's)"
                 )
-            for name in ("temporal", "spatial"):
-                if "\n" in getattr(r, name) or "\r" in getattr(r, name):
-                    raise DatasetError(f"re-plan at step {r.step}: {name} must be a single line")
-            try:
-                parse(r.sketch)
-            except SketchError as e:
-                raise DatasetError(f"re-plan at step {r.step}: bad sketch JSON: {e}") from None
+            _check_plan_text(r, ("temporal", "spatial"), f"re-plan at step {r.step}")
 
     def reasoning_steps(self) -> list[int]:
         """Steps that get a reasoning sample: every subtask start and every scene change."""

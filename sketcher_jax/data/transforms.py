@@ -115,11 +115,8 @@ def policy_norm_stats(reader, io: PolicyIO, horizon: int) -> NormStats:
         if stats is None:
             raise ValueError(f"{reader.path} has no norm stats (python -m sketcher_jax.data.normalize)")
         return stats
-    return _policy_norm_stats(os.path.abspath(reader.path), _mtime(reader.path), io, int(horizon))
-
-
-def _mtime(path) -> int:
-    return os.stat(path).st_mtime_ns
+    path = os.path.abspath(reader.path)
+    return _policy_norm_stats(path, os.stat(path).st_mtime_ns, io, int(horizon))
 
 
 @functools.lru_cache(maxsize=8)
