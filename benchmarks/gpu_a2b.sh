@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
 # One device call (< 10 min on an H100): MJX data for place_a2b_left/right (+ held-out episodes), the full
 # model and the pi0-style baseline trained side by side on the one GPU, then closed-loop evaluation of
-# every row in parallel processes, open-loop diagnostics and a few MP4s. Everything lands in $OUT/a2b.tgz
+# every row in parallel processes, open-loop diagnostics and a few MP4s. S1_STEPS > 0 trains stage 1 (the
+# grounding / pointing corpus of the same episodes) first and starts `full` from its export; BASELINE=0
+# skips the pi0-style baseline (one training gets the whole GPU); ROWS picks the evaluations. A second
+# call on the same warm machine reuses the data and every export already there. Everything lands in $OUT/a2b.tgz
 # (re-packed after every phase, so a cut-off call still brings back what finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
 set -uo pipefail
 export XLA_PYTHON_CLIENT_PREALLOCATE=false TF_CPP_MIN_LOG_LEVEL=2
 VARIANT=${VARIANT:-small} SIZE=${SIZE:-112} EPISODES=${EPISODES:-1000} HELDOUT=${HELDOUT:-32}
-STEPS=${STEPS:-3000} ENVS=${ENVS:-128} REPLAN=${REPLAN:-3}
+STEPS=${STEPS:-3000} ENVS=${ENVS:-128} REPLAN=${REPLAN:-3} S1_STEPS=${S1_STEPS:-0} BASELINE=${BASELINE:-1}
+BATCH=${BATCH:-32} ROWS=${ROWS:-full gt_upper pi0_baseline full_replan no_sketch_eval hitl_oracle}
 BUDGET=${BUDGET:-600} END=${END:-$(( BUDGET - 35 ))} TRAIN_END=${TRAIN_END:-$(( END - 195 ))}  # seconds from start
 read -ra TASKS <<< "${TASKS:-place_a2b_left place_a2b_right}"
 T0=$(date +%s) R=/tmp/a2b
@@ -17,6 +21,7 @@ left() { local s=$(( $1 - ($(date +%s) - T0) )); echo $(( s > 5 ? s : 5 )); }
 el() { echo "[$(( $(date +%s) - T0 )) s] $*" | tee -a $O/phases.log; tar czf "$OUT/a2b.tgz" -C $R o 2>/dev/null; }
 
 el "data: ${TASKS[*]} x $EPISODES train + $HELDOUT held-out episodes at $SIZE px"
+[ -d $R/data/train ] && el "data: reusing $R/data" || {
 for t in "${TASKS[@]}"; do
   python -m mjx_envs.generate --task $t --episodes $EPISODES --out $R/data/$t --image-size $SIZE --chunk 200 \
     --no-progress > $O/gen_$t.log 2>&1 &
@@ -32,17 +37,37 @@ readers = [EpisodeReader(f"{root}/{t}") for t in tasks]
 info = write_dataset(f"{root}/train", (r[i] for r in readers for i in range(len(r))), name="a2b")
 print("merged", info["num_episodes"], "episodes")
 EOF
+}
 
-el "train: full and pi0_baseline side by side ($STEPS steps, stopped at $TRAIN_END s)"
-train() {  # $1 = row name, rest = config overrides
-  timeout -s TERM $(left $TRAIN_END) python -m train.main --config configs/stage3.py:$VARIANT --workdir $R/$1 \
+train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = config overrides
+  [ -d $R/$1/export ] && { el "train $1: reusing $R/$1/export (a previous call on this machine)"; return; }
+  timeout -s TERM $(left $2) python -m train.main --config configs/stage$3.py:$VARIANT --workdir $R/$1 \
     --config.data.path=$R/data/train --config.num_train_steps=$STEPS --config.log_every=100 \
-    --config.checkpoint_every=100000 --config.tensorboard=False --config.data.episode_cache=1000 "${@:2}" \
-    > $O/train_$1.log 2>&1
+    --config.checkpoint_every=100000 --config.tensorboard=False --config.data.episode_cache=2100 \
+    --config.batch_size=${TRAIN_BATCH:-$BATCH} "${@:4}" > $O/train_$1.log 2>&1
   echo "train $1 exit $?" >> $O/phases.log; cp $R/$1/metrics.jsonl $O/metrics_$1.jsonl
   python -m train.export --workdir $R/$1 --out $R/$1/export --overwrite > $O/export_$1.log 2>&1
 }
-train full & train pi0_baseline --config.data.reasoning=False &
+INIT=()
+if (( S1_STEPS > 0 )); then
+  S1_END=${S1_END:-$(( TRAIN_END / 3 ))}
+  el "train: stage 1 ($S1_STEPS steps, stopped at $S1_END s)"
+  TRAIN_BATCH=${S1_BATCH:-$BATCH} train stage1 $S1_END 1 --config.num_train_steps=$S1_STEPS --config.data.max_len=${S1_LEN:-320}
+  INIT=(--config.init_from=$R/stage1/export)
+  python - $R/stage1/export $R/data/heldout_${TASKS[0]} > $O/grounding_stage1.txt 2>&1 <<'EOF' &
+import json, sys
+from sketcher_jax.agent import Policy, format_grounding, grounding_report
+report = grounding_report(Policy.load(sys.argv[1]), sys.argv[2], num_samples=96)
+print(format_grounding(report)); print(json.dumps(report))
+EOF
+fi
+if (( ${PROBE:-0} )); then  # can the variant's vision tower ground at all? (benchmarks/grounding_probe.py)
+  timeout $(left $TRAIN_END) python benchmarks/grounding_probe.py --data $R/data/${TASKS[0]} --variant $VARIANT \
+    --steps ${PROBE_STEPS:-1500} > $O/grounding_probe.txt 2>&1 &
+fi
+el "train: full$( (( BASELINE )) && echo ' and pi0_baseline side by side') ($STEPS steps, stopped at $TRAIN_END s)"
+train full $TRAIN_END 3 "${INIT[@]}" &
+(( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False &
 wait
 
 el "eval: $ENVS held-out envs per task and row"
@@ -50,14 +75,15 @@ ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
     --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${@:4}" > $O/eval_$1_$3.log 2>&1
 }
+on() { [[ " $ROWS " == *" $1 "* ]]; }
 for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison on the others
-  ev full full $t --video $O/video --video-envs 2 &
-  ev gt_upper full $t --hitl gt &
-  ev pi0_baseline pi0_baseline $t &
+  on full && ev full full $t --video $O/video --video-envs 2 &
   [ $t = ${TASKS[0]} ] || continue
-  ev full_replan$REPLAN full $t --replan-every $REPLAN &
-  ev no_sketch_eval full $t --ablate no_sketch &
-  ev hitl_oracle full $t --hitl oracle &
+  on gt_upper && ev gt_upper full $t --hitl gt &
+  (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
+  on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
+  on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
+  on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
 done
 diagnose() {  # $1 = run, $2 = dataset name: open-loop report (held-out vs training episodes)
   timeout -s INT $(left $END) python - $R $1 $2 > $O/diagnostics_$1_$2.txt 2>&1 <<'EOF'
@@ -68,7 +94,8 @@ report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{da
 print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
 EOF
 }
-diagnose full heldout_${TASKS[0]} & diagnose full ${TASKS[0]} &
+diagnose full heldout_${TASKS[0]} &
+(( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
 wait
 head -n 12 $O/diagnostics_*.txt
 python - $O <<'EOF'

@@ -12,6 +12,9 @@ env (normalisation, padding, chunk offsets). These numbers tell them apart (issu
              and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
              rejects), the subtask text's exact-match rate and the sketch's box IoU and point / star
              errors (px, `data.annotate.compare_sketches`) against the plan's ground truth.
+  grounding  (`grounding_report`, also for stage-1 models) greedy answers to the stage-1 grounding and
+             pointing questions (`data.corpora.stage1_samples`) on held-out frames: box IoU, box-centre
+             and point errors in px. It tells whether the image pathway has formed at all.
   swap       how far the predicted chunk moves (mean abs) when the base view, the wrist view, the
              sketch (reference view + sketch arrays) or the state comes from a sample of another episode,
              with the same flow noise and every other input unchanged, next to how far the expert
@@ -29,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 from collections.abc import Iterator, Sequence
 
 import jax
@@ -36,9 +40,10 @@ import numpy as np
 
 from sketcher_jax.agent.policy import Policy
 from sketcher_jax.data.annotate import compare_sketches
+from sketcher_jax.data.corpora import stage1_samples
 from sketcher_jax.data.episodes import Episode, EpisodeReader
-from sketcher_jax.data.samples import Plan, SampleBuilder, SampleConfig, resize
-from sketcher_jax.sketch import Sketch, SketchError, validate
+from sketcher_jax.data.samples import NUM_IMAGES, Plan, SampleBuilder, SampleConfig, resize
+from sketcher_jax.sketch import Sketch, SketchError, box_iou, validate
 from sketcher_jax.text import decode_generation
 
 # Report name and scale of each env action dim: MJX's `ACTION_LAYOUT` (x, y, z in m, yaw in rad, gripper).
@@ -299,6 +304,105 @@ def open_loop_report(
         "reasoning": _reasoning(policy, reasoning, k_reason, batch_size),
         "swap": _swap(policy, action, env, k_act, batch_size, rng, units),
     }
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", text)]
+
+
+def grounding_report(
+    policy: Policy,
+    episodes: str | os.PathLike | Sequence[Episode],
+    *,
+    num_samples: int = 64,
+    seed: int = 0,
+    batch_size: int = 8,
+) -> dict:
+    """Greedy answers to up to `num_samples` stage-1 grounding ("[x1, y1, x2, y2]") and pointing ("(x,
+    y)") questions on `episodes`, asked as training asks them (the keyframe in image slot 0, the other
+    slots masked), scored against the ground truth in the model's frame: {"grounding": {n, box_iou,
+    centre_error_px, unparsed}, "pointing": {n, point_error_px, unparsed}}. An answer without the
+    right count of numbers (or a gate that does not reason) counts as unparsed."""
+    if num_samples < 1 or batch_size < 1:
+        raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
+    if isinstance(episodes, (str, os.PathLike)):
+        episodes = EpisodeReader(episodes)
+    S, bor = policy.image_size, policy.model.config.bor_id
+    questions = [
+        q
+        for e in range(len(episodes))
+        for q in stage1_samples(episodes[e], image_size=S)
+        if q.kind in ("grounding", "pointing")
+    ]
+    if not questions:
+        raise ValueError("grounding_report needs annotated episodes with a sketch box or point")
+    rng = np.random.default_rng(seed)
+    questions = [questions[i] for i in np.sort(rng.permutation(len(questions))[:num_samples])]
+    scores: dict[str, dict[str, list]] = {k: {"score": [], "error": []} for k in ("grounding", "pointing")}
+    blank = np.zeros((S, S, 3), np.uint8)
+    key = jax.random.key(seed)
+    for b, rows, n in _batches(questions, batch_size):
+        prompts = []
+        for q in rows:
+            seq = policy.sequences.build(
+                num_images=NUM_IMAGES, instruction=q.prompt, history=list(q.history), mode="prefix"
+            )
+            prompts.append({"tokens": seq.tokens, "input_mask": seq.input_mask, "ar_mask": seq.ar_mask})
+        images = np.stack([resize(np.asarray(q.images[0]), S) for q in rows])
+        blanks = np.stack([blank] * len(rows))
+        no_sketch = np.zeros(len(rows), bool)
+        inputs = policy.batch(
+            images,
+            blanks,
+            blanks,
+            no_sketch,
+            [policy.sketch_fields(None, S, S)] * len(rows),
+            prompts,
+            np.zeros((len(rows), policy.io.state_dims), np.float32),
+        )
+        inputs["image_mask"] = np.stack([~no_sketch, no_sketch, no_sketch], 1)  # stage 1: slot 0 only
+        cache, logits, gate, _ = policy.decide(policy.params, inputs, no_sketch)
+        active = np.asarray(gate) == bor
+        tokens, lengths = policy.reason(
+            policy.params, cache, logits, jax.random.fold_in(key, b), active, np.zeros(len(rows), np.float32)
+        )
+        tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+        for i, q in enumerate(rows[:n]):
+            truth = _numbers(q.target)
+            got = _numbers(policy.tokenizer.decode(tokens[i, : max(lengths[i] - 1, 0)].tolist()))
+            ok = bool(active[i]) and len(got) == len(truth)
+            if q.kind == "grounding":
+                centre = lambda v: np.array([(v[0] + v[2]) / 2, (v[1] + v[3]) / 2])  # noqa: E731
+                scores["grounding"]["score"].append(box_iou(got, truth) if ok else 0.0)
+                err = np.abs(centre(got) - centre(truth)).mean() if ok else np.nan
+            else:
+                err = np.abs(np.subtract(got, truth)).mean() if ok else np.nan
+            scores[q.kind]["error"].append(err)
+    out = {}
+    for kind, metric in (("grounding", "centre_error_px"), ("pointing", "point_error_px")):
+        errors = scores[kind]["error"]
+        out[kind] = {
+            "n": len(errors),
+            metric: _mean(errors),
+            "unparsed": int(np.isnan(np.asarray(errors, np.float64)).sum()) if errors else 0,
+        }
+        if kind == "grounding":
+            out[kind]["box_iou"] = _mean(scores[kind]["score"])
+    return out
+
+
+def format_grounding(d: dict) -> str:
+    """`grounding_report`'s dict as one line."""
+    g, p = d["grounding"], d["pointing"]
+
+    def num(v) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    return (
+        f"grounding (stage-1 questions, greedy): {g['n']} boxes, IoU {num(g.get('box_iou'))}, centre error "
+        f"{num(g['centre_error_px'])} px, {g['unparsed']} unparsed; {p['n']} points, error "
+        f"{num(p['point_error_px'])} px, {p['unparsed']} unparsed"
+    )
 
 
 def format_report(d: dict) -> str:

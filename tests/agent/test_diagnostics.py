@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from configs import stage3
-from sketcher_jax.agent import Policy, format_report, open_loop_report
+from sketcher_jax.agent import Policy, format_grounding, format_report, grounding_report, open_loop_report
 from sketcher_jax.agent.diagnostics import ACTION_UNITS, SWAPS, policy_samples
 from sketcher_jax.data import (
     EpisodeReader,
@@ -19,6 +19,7 @@ from sketcher_jax.data import (
     policy_norm_stats,
     write_dataset,
 )
+from sketcher_jax.data.corpora import stage1_samples
 from sketcher_jax.data.samples import Ablation
 from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.text import Tokenizer
@@ -164,3 +165,28 @@ def test_reasoning_scores(setup):
     )
     r = bad["reasoning"]
     assert r["parse_failure_rate"] == 1.0 and r["subtask_exact_match"] == 0.0 and r["box_iou"] is None
+
+
+def test_grounding_scores(setup):
+    """Answers that are the stage-1 targets score box IoU 1 and zero centre / point errors; answers
+    without numbers count as unparsed, and every question is asked once."""
+    policy, _, episodes = setup
+    S = policy.image_size
+    questions = [
+        q for ep in episodes for q in stage1_samples(ep, image_size=S) if q.kind in ("grounding", "pointing")
+    ]
+    counts = {k: sum(q.kind == k for q in questions) for k in ("grounding", "pointing")}
+    assert counts["grounding"] and counts["pointing"]
+    n = len(questions)
+    good = grounding_report(
+        scripted(policy, [q.target for q in questions]), episodes, num_samples=n, batch_size=BATCH
+    )
+    assert {k: good[k]["n"] for k in counts} == counts
+    assert good["grounding"]["box_iou"] == pytest.approx(1.0)
+    assert good["grounding"]["centre_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["pointing"]["point_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["grounding"]["unparsed"] == good["pointing"]["unparsed"] == 0
+    bad = grounding_report(scripted(policy, ["nowhere"] * n), episodes, num_samples=n, batch_size=BATCH)
+    assert bad["grounding"]["unparsed"] == counts["grounding"] and bad["grounding"]["box_iou"] == 0.0
+    assert bad["pointing"]["point_error_px"] is None
+    assert "unparsed" in format_grounding(bad)
