@@ -4,7 +4,8 @@
 # every row in parallel processes, open-loop diagnostics and a few MP4s. S1_STEPS > 0 trains stage 1 (the
 # grounding / pointing corpus of the same episodes) first and starts `full` from its export; BASELINE=0
 # skips the pi0-style baseline (one training gets the whole GPU); ROWS picks the evaluations. A second
-# call on the same warm machine reuses the data and every export already there. Everything lands in $OUT/a2b.tgz
+# call on the same warm machine reuses the data and every export already there. PROBE=1 runs
+# benchmarks/grounding_probe.py beside the training; STAGE3=0 stops after stage 1 and its grounding report. Everything lands in $OUT/a2b.tgz
 # (re-packed after every phase, so a cut-off call still brings back what finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
@@ -48,22 +49,27 @@ train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = co
   echo "train $1 exit $?" >> $O/phases.log; cp $R/$1/metrics.jsonl $O/metrics_$1.jsonl
   python -m train.export --workdir $R/$1 --out $R/$1/export --overwrite > $O/export_$1.log 2>&1
 }
+if (( ${PROBE:-0} )); then  # can the variant's vision tower ground at all? (benchmarks/grounding_probe.py)
+  timeout $(left $TRAIN_END) python benchmarks/grounding_probe.py --data $R/data/${TASKS[0]} --variant $VARIANT \
+    --steps ${PROBE_STEPS:-1500} > $O/grounding_probe.txt 2>&1 &
+fi
 INIT=()
 if (( S1_STEPS > 0 )); then
   S1_END=${S1_END:-$(( TRAIN_END / 3 ))}
   el "train: stage 1 ($S1_STEPS steps, stopped at $S1_END s)"
   TRAIN_BATCH=${S1_BATCH:-$BATCH} train stage1 $S1_END 1 --config.num_train_steps=$S1_STEPS --config.data.max_len=${S1_LEN:-320}
   INIT=(--config.init_from=$R/stage1/export)
-  python - $R/stage1/export $R/data/heldout_${TASKS[0]} > $O/grounding_stage1.txt 2>&1 <<'EOF' &
+  python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} > $O/grounding_stage1.txt 2>&1 <<'EOF' &
 import json, sys
 from sketcher_jax.agent import Policy, format_grounding, grounding_report
-report = grounding_report(Policy.load(sys.argv[1]), sys.argv[2], num_samples=96)
-print(format_grounding(report)); print(json.dumps(report))
+policy = Policy.load(sys.argv[1])
+for data in sys.argv[2:]:  # held-out, then training episodes
+    report = grounding_report(policy, data, num_samples=96)
+    print(data, format_grounding(report)); print(json.dumps(report), flush=True)
 EOF
 fi
-if (( ${PROBE:-0} )); then  # can the variant's vision tower ground at all? (benchmarks/grounding_probe.py)
-  timeout $(left $TRAIN_END) python benchmarks/grounding_probe.py --data $R/data/${TASKS[0]} --variant $VARIANT \
-    --steps ${PROBE_STEPS:-1500} > $O/grounding_probe.txt 2>&1 &
+if (( ! ${STAGE3:-1} )); then  # STAGE3=0: stage 1 and its grounding report only
+  wait; cat $O/grounding_*.txt; el done; exit 0
 fi
 el "train: full$( (( BASELINE )) && echo ' and pi0_baseline side by side') ($STEPS steps, stopped at $TRAIN_END s)"
 train full $TRAIN_END 3 "${INIT[@]}" &

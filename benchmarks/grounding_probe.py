@@ -78,6 +78,8 @@ def main(argv=None) -> int:
     S, D = vcfg.image_size, 128
     train_i = np.flatnonzero(eps < eps.max() + 1 - a.held_out)
     test_i = np.flatnonzero(eps >= eps.max() + 1 - a.held_out)
+    if not len(train_i):
+        raise SystemExit(f"{a.data}: {eps.max() + 1} usable episodes, not more than --held-out {a.held_out}")
 
     class Probe(nn.Module):
         @nn.compact

@@ -15,7 +15,14 @@ images, tokenise), batched (as a `MapDataset`, so batch i is a function of i alo
 Everything is a pure function of (seed, batch index): the stream is the same for any number of
 threads or workers, and `iterator.get_state()` / `set_state()` restore it exactly (bitwise-identical
 batches).
-Multi-host: each process reads the slice `shard_index::shard_count` of the mixed stream.
+Multi-host: the modes are sharded before they are mixed -- process p of P mixes the draws p, p + P,
+p + 2P, ... of the reasoning stream with those of the action stream (`mode_balanced(shard_index=p,
+shard_count=P)`), in the same interleave. Every process's stream is thus itself balanced per eq. 1
+(the same mode pattern as a single process: with w = 0.5 each of its batches holds both modes equally),
+and over whole mixing periods the processes together draw exactly the samples a single process would:
+the union of the processes' batch i (of `batch_size` each) is the single-process batch i of
+`P * batch_size` samples (for an even `batch_size` at w = 0.5). Slicing the mixed stream element-wise
+(`[p::P]`) instead would give one host only reasoning samples and the other only action samples.
 """
 
 from __future__ import annotations
@@ -88,21 +95,31 @@ def mode_balanced(
     *,
     seed: int,
     reasoning_weight: float = 0.5,
+    shard_index: int = 0,
+    shard_count: int = 1,
 ) -> grain.MapDataset:
     """Infinite mix of the two modes: each side repeated and reshuffled every epoch with its own seed
     (derived from `seed`; `EpochShuffle`), then `grain.MapDataset.mix` with weights (w, 1 - w). An empty
-    reasoning set gives the action set alone."""
+    reasoning set gives the action set alone.
+
+    `shard_index` / `shard_count` (p / P): process p's share -- each side's shuffled stream is sliced
+    `[p::P]` before the mix, so the shard has the same mode pattern as the whole stream, and the P
+    shards' first n elements together are the whole stream's first P * n (as a multiset) whenever n is
+    a whole number of mixing periods (2 at w = 0.5). The permutations depend on `seed` only, not on p."""
     if not 0.0 < reasoning_weight < 1.0:
         raise ValueError(f"reasoning_weight must be in (0, 1), got {reasoning_weight}")
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"need 0 <= shard_index < shard_count, got {shard_index}, {shard_count}")
     as_ds = lambda d: d if isinstance(d, grain.MapDataset) else grain.MapDataset.source(d)  # noqa: E731
     reasoning, action = as_ds(reasoning), as_ds(action)
     seed_r, seed_a = (int(s) for s in np.random.SeedSequence(seed).generate_state(2))
     if len(action) == 0:
         raise ValueError("the action set is empty")
-    a = EpochShuffle(action, seed_a)
+    shard = lambda d: d[shard_index::shard_count] if shard_count > 1 else d  # noqa: E731
+    a = shard(EpochShuffle(action, seed_a))
     if len(reasoning) == 0:
         return a
-    r = EpochShuffle(reasoning, seed_r)
+    r = shard(EpochShuffle(reasoning, seed_r))
     return grain.MapDataset.mix([r, a], weights=[reasoning_weight, 1.0 - reasoning_weight])
 
 
@@ -159,7 +176,8 @@ class PipelineConfig:
       worker_buffer: batches buffered per worker.
       episode_cache: decoded episodes kept per process.
       normalize: normalise state/action with the model-space norm stats (`transforms.policy_norm_stats`).
-      shard_index / shard_count: this process's slice of the stream (None = jax.process_index/count).
+      shard_index / shard_count: this process's share of the stream (None = jax.process_index/count):
+        each mode is sharded before the mix (`mode_balanced`), so every process's stream is balanced.
     """
 
     batch_size: int
@@ -193,14 +211,19 @@ def make_dataset(
         norm_stats = policy_norm_stats(reader, config.samples.io, config.samples.action_horizon)
     builder = SampleBuilder(sequences, config.samples, norm_stats if config.normalize else None)
     r_refs, a_refs = sample_refs(reader.info["episodes"], reasoning=config.samples.ablation.reasoning)
-    ds = mode_balanced(list(r_refs), list(a_refs), seed=config.seed, reasoning_weight=config.reasoning_weight)
     index, count = config.shard_index, config.shard_count
     if index is None or count is None:
         import jax
 
         index, count = jax.process_index(), jax.process_count()
-    if count > 1:
-        ds = ds[index::count]
+    ds = mode_balanced(
+        list(r_refs),
+        list(a_refs),
+        seed=config.seed,
+        reasoning_weight=config.reasoning_weight,
+        shard_index=index,
+        shard_count=count,
+    )
     # Batching the MapDataset (before the iterator) makes each batch a function of its index alone, so
     # the workers of mp_prefetch (which slice the dataset) yield whole batches in order and the stream
     # does not depend on the number of workers or threads.

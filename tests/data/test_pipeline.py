@@ -119,22 +119,54 @@ def test_workers_restore_and_match(dataset, sequences, config):
         it.close()
 
 
-def test_shard_slices(dataset, sequences, config):
-    full = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, batch_size=1))), 6)
+def test_mode_balanced_shards():
+    """Each shard follows the single-process mode pattern (eq. 1 per process), and over whole mixing
+    periods the shards together draw exactly the single-process samples -- also for set sizes that the
+    shard count does not divide and for 3:1 weights (a period of 4)."""
+    rs, acts = [("r", i) for i in range(7)], [("a", i) for i in range(11)]
+    for w, period in ((0.5, 2), (0.75, 4)):
+        full = mode_balanced(rs, acts, seed=3, reasoning_weight=w)
+        pattern = [full[i][0] for i in range(12 * period)]
+        assert pattern.count("r") == w * len(pattern)  # exact in every whole period
+        for count in (2, 3):
+            shards = [
+                mode_balanced(rs, acts, seed=3, reasoning_weight=w, shard_index=i, shard_count=count)
+                for i in range(count)
+            ]
+            n = 12 * period  # several epochs of both sets
+            items = [[s[j] for j in range(n)] for s in shards]
+            assert all([m for m, _ in x] == pattern for x in items)
+            union = sorted(x for part in items for x in part)
+            assert union == sorted(full[j] for j in range(count * n))
+    with pytest.raises(ValueError, match="shard_index"):
+        mode_balanced(rs, acts, seed=0, shard_index=2, shard_count=2)
+    only_action = [mode_balanced([], acts, seed=0, shard_index=i, shard_count=2) for i in range(2)]
+    assert sorted([only_action[0][j] for j in range(11)] + [only_action[1][j] for j in range(11)]) == sorted(
+        mode_balanced([], acts, seed=0)[j] for j in range(22)
+    )
+
+
+def test_shards_balanced_and_union(dataset, sequences, config):
+    """shard_count=2: both processes' batches are 50/50 (eq. 1), and the union of their batch i is the
+    single-process batch i of twice the size (so together they draw the single-process samples)."""
+    ids = lambda b: sorted(zip(b["episode"].tolist(), b["step"].tolist(), b["is_action"].tolist()))  # noqa: E731
+    n = 3
+    full = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, batch_size=8))), n)
     parts = [
         take(
-            iter(
-                make_dataset(
-                    dataset,
-                    sequences,
-                    dataclasses.replace(config, batch_size=1, shard_index=i, shard_count=2),
-                )
-            ),
-            3,
+            iter(make_dataset(dataset, sequences, dataclasses.replace(config, shard_index=i, shard_count=2))),
+            n,
         )
         for i in range(2)
     ]
-    assert same([parts[i % 2][i // 2] for i in range(6)], full)
+    for part in parts:
+        assert all(int(b["is_action"].sum()) == 2 for b in part)  # old element-wise split: 0 or 4
+    for i in range(n):
+        assert ids(parts[0][i]) != ids(parts[1][i])
+        assert sorted(ids(parts[0][i]) + ids(parts[1][i])) == ids(full[i])
+    # deterministic per (seed, index): a rebuilt shard gives the same batches
+    again = make_dataset(dataset, sequences, dataclasses.replace(config, shard_index=1, shard_count=2))
+    assert same(take(iter(again), n), parts[1])
 
 
 def test_device_put_and_throughput(dataset, sequences, config):

@@ -2,6 +2,7 @@
 clean stop on SIGTERM, config errors before anything compiles."""
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -114,19 +115,28 @@ def _wait_for(pred, proc, timeout=300):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_resume_after_signal_gives_identical_losses(dataset, reference, tmp_path, sig):
+def test_resume_after_signal_gives_identical_losses(dataset, reference, tmp_path, sig, caplog):
     ref = losses(reference[0])
     proc = _start(dataset, tmp_path)
     metrics = tmp_path / "metrics.jsonl"
-    _wait_for(lambda: metrics.exists() and len(metrics.read_text().splitlines()) >= 12, proc)
+    saved10 = tmp_path / "checkpoints" / "10"  # Orbax renames a finished save into place
+    _wait_for(lambda: saved10.is_dir() and len(metrics.read_text().splitlines()) >= 12, proc)
     proc.send_signal(sig)
     rc = proc.wait(timeout=120)
     if sig == signal.SIGTERM:
         assert rc == 0, proc.stdout.read().decode()[-3000:]  # saved a final checkpoint, exited cleanly
     first = losses(tmp_path)
     assert len(first) < STEPS
-    train(config(dataset), tmp_path)  # resumes from the latest readable checkpoint
+    n_first = len(metrics.read_text().splitlines())
+    latest = max(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
+    assert latest >= 10
+    if sig == signal.SIGTERM:
+        assert latest == max(first)  # the final checkpoint is at the step it stopped on
+    with caplog.at_level(logging.INFO, logger="train"):
+        train(config(dataset), tmp_path)  # resumes from the latest readable checkpoint
+    assert f"resumed from step {latest} " in caplog.text
     rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert rows[n_first]["step"] == latest + 1  # the restarted run's first step follows the checkpoint
     resumed = {}
     for r in rows:  # steps logged after the restart overwrite the ones lost with the kill
         resumed[r["step"]] = r["loss"]
@@ -144,9 +154,33 @@ def test_corrupt_latest_checkpoint_falls_back(dataset, reference, tmp_path, capl
     for f in latest.rglob("*"):
         if f.is_file() and f.stat().st_size > 0 and "state" in str(f):
             f.write_bytes(b"garbage")
-    last = train(config(dataset, num_train_steps=STEPS), tmp_path)
-    assert "unreadable" in caplog.text
-    assert last["step"] == STEPS  # resumed from step 30 and re-ran 31..40
+    with caplog.at_level(logging.INFO, logger="train"):
+        last = train(config(dataset, num_train_steps=STEPS), tmp_path)
+    assert f"checkpoint at step {STEPS} is unreadable" in caplog.text
+    assert f"resumed from step {STEPS - 10} " in caplog.text
+    assert min(losses(tmp_path)) == STEPS - 9  # resumed from step 30 and re-ran 31..40
+    assert last["step"] == STEPS
+    assert [p.name.split("-")[0] for p in (tmp_path / "checkpoints_unreadable").iterdir()] == [str(STEPS)]
+
+
+def test_resume_with_ema_turned_on_stops_and_keeps_the_checkpoints(dataset, reference, tmp_path):
+    """The reference run has no EMA; resuming its checkpoints with the EMA on names the checkpoint
+    and the EMA leaves it lacks, trains nothing and moves no checkpoint."""
+    import shutil
+
+    from train.checkpointing import CheckpointMismatchError
+
+    shutil.copytree(reference[0] / "checkpoints", tmp_path / "checkpoints")
+    before = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    with pytest.raises(CheckpointMismatchError) as info:
+        train(config(dataset, **{"optimizer.ema_decay": 0.999}), tmp_path)
+    message = str(info.value)
+    assert str(tmp_path / "checkpoints" / str(STEPS)) in message
+    assert "ema_params." in message and "not in the checkpoint" in message
+    assert all(d.startswith("ema_params.") for d in info.value.differences)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == before
+    assert not (tmp_path / "checkpoints_unreadable").exists()
+    assert not (tmp_path / "metrics.jsonl").exists()
 
 
 @pytest.mark.parametrize(
