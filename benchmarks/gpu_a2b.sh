@@ -6,7 +6,8 @@
 # skips the pi0-style baseline (one training gets the whole GPU); ROWS picks the evaluations. A second
 # call on the same warm machine reuses the data and every export already there. PT_STEPS > 0 first
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
-# stops after stage 1 and its grounding report; S1_EXTRA adds stage-1 overrides. Everything lands in $OUT/a2b.tgz
+# stops after stage 1 and its grounding report; S1_EXTRA / S3_EXTRA add stage-1 / stage-3 overrides (both
+# stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). Everything lands in $OUT/a2b.tgz
 # (re-packed after every phase, so a cut-off call still brings back what finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
@@ -58,6 +59,7 @@ if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to lo
     --out $R/pretrain --steps $PT_STEPS --batch ${PT_BATCH:-128} --held_out ${PT_HELD_OUT:-64} > $O/pretrain_vision.txt 2>&1
   [ -d $R/pretrain ] && INIT=(--config.init_from=$R/pretrain)
 fi
+PT_INIT=("${INIT[@]}")
 if (( S1_STEPS > 0 )); then
   S1_END=${S1_END:-$(( TRAIN_END / 3 ))}
   el "train: stage 1 ($S1_STEPS steps, stopped at $S1_END s)"
@@ -77,8 +79,8 @@ if (( ! ${STAGE3:-1} )); then  # STAGE3=0: stage 1 and its grounding report only
   wait; cat $O/grounding_*.txt; el done; exit 0
 fi
 el "train: full$( (( BASELINE )) && echo ' and pi0_baseline side by side') ($STEPS steps, stopped at $TRAIN_END s)"
-train full $TRAIN_END 3 "${INIT[@]}" &
-(( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False &
+train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
+(( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
 wait
 
 el "eval: $ENVS held-out envs per task and row"

@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from mjx_envs._mjx import mjx
 from mjx_envs.render import Renderer
 
 # Tabletop test scene: floor + table (box) + free box / sphere / capsule and a fixed ellipsoid, all coloured

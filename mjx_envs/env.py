@@ -36,9 +36,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from mjx_envs import scene
+from mjx_envs._mjx import mjx
 
 ACTION_LAYOUT = ("x", "y", "z", "yaw", "gripper")
 ACTION_DIM = len(ACTION_LAYOUT)

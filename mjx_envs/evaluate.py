@@ -31,6 +31,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import logging
 import math
 import sys
 import time
@@ -47,7 +48,10 @@ import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
 from mjx_envs.env import ACTION_DIM
 from mjx_envs.video import VideoWriter, frame
+from sketcher_jax import cli
 from sketcher_jax.sketch import Sketch, SketchError, box_iou
+
+log = logging.getLogger(__name__)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -155,7 +159,7 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "success_rate": k / num_envs,
         "success_ci95": [lo, hi],
         "num_success": k,
-        "failure_rate": float(failed.mean()),
+        "physics_failure_rate": float(failed.mean()),  # episodes whose physics blew up
         "subtask_completion": per_subtask,
         "subtask_completion_mean": float((sub * active).sum() / max(active.sum(), 1)),
         "disturbed_rate": float(cat["disturbed"].mean()),
@@ -169,11 +173,13 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
 
 
 def _bar(progress: bool, total: int, desc: str):
+    """A tqdm bar over control steps, opened once the first step has compiled (its rate and ETA are the
+    steady ones); None without `progress`."""
     if not progress:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, file=sys.stderr)
+    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr)
 
 
 # -- the scripted expert --------------------------------------------------------------------------------
@@ -201,7 +207,8 @@ def evaluate_expert(
     rngs, chunk = _chunks(seed, num_envs, chunk)
     nchunks = len(rngs) // chunk
     writer = VideoWriter(video, env.task.name, min(video_envs, chunk), 1.0 / env.dt) if video else None
-    bar = _bar(progress, nchunks * max_steps, env.task.name)
+    bar = None
+    log.info("%s: compiling the expert's batched step (%d envs per chunk)", env.task.name, chunk)
     finals, compile_s, run_s = [], 0.0, 0.0
     for c in range(nchunks):
         t0 = time.time()
@@ -216,6 +223,7 @@ def evaluate_expert(
                 jax.block_until_ready(state)
                 if c == 0:
                     compile_s = time.time() - t0
+                    bar = _bar(progress, nchunks * max_steps, env.task.name)
                 t1 = time.time()
             if bar is not None:
                 bar.update(1)
@@ -446,7 +454,12 @@ def evaluate_agent(
     nchunks = len(rngs) // chunk
     agent = SketchAgent(policy, config, action_dim=ACTION_DIM, on_sketch=hitl)
     writer = VideoWriter(video, env.task.name, min(video_envs, chunk), 1.0 / env.dt) if video else None
-    bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
+    bar = None
+    log.info(
+        "%s: compiling the agent's reasoning, acting and the env step (%d envs per chunk)",
+        env.task.name,
+        chunk,
+    )
     finals, counts, steps_run, causes = [], {k: [] for k in COUNTERS}, [], []
     timers = dict.fromkeys((*TIMERS, "render_s", "physics_s"), 0.0)
     compile_s, wall_s = 0.0, 0.0
@@ -494,6 +507,7 @@ def evaluate_agent(
             local["physics_s"] += time.perf_counter() - t2
             if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
                 compile_s = time.perf_counter() - t_chunk
+                bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
                 base = {**agent.timers, **local}
                 for k in local:
                     local[k] = 0.0
@@ -560,7 +574,7 @@ def evaluate_agent(
 def main(argv=None) -> int:
     from sketcher_jax.agent import ABLATIONS
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = cli.ArgumentParser(prog="mjx_envs.evaluate", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, help=f"one of {sorted(mjx_envs.TASKS)}")
     p.add_argument(
         "--policy", default="expert", help="'expert' or an export directory (python -m train.export)"
@@ -592,6 +606,15 @@ def main(argv=None) -> int:
     )
     p.add_argument("--diagnostics-samples", type=int, default=64, help="samples per diagnostic")
     a = p.parse_args(argv)
+    cli.setup(a.verbosity, a.compile_cache)
+    from sketcher_jax.agent import PolicyError
+    from sketcher_jax.checkpoints import ExportError
+    from sketcher_jax.data import DatasetError
+
+    return cli.guard(p.prog, lambda: _run(p, a), (PolicyError, ExportError, DatasetError))
+
+
+def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.num_envs < 1:
         p.error(f"--num-envs must be >= 1, got {a.num_envs}")
     if a.task not in mjx_envs.TASKS:

@@ -32,7 +32,6 @@ On CPU keep `chunk` <= 32 (a vmapped batch of 64 envs hangs in XLA's CPU runtime
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import hashlib
@@ -52,6 +51,7 @@ import numpy as np
 
 import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
+from sketcher_jax import cli
 from sketcher_jax.data.annotate import (
     DONE_NONE_TEMPLATES,
     DONE_TEMPLATES,
@@ -351,11 +351,9 @@ def iter_episodes(
     env, _, reset, step = rollout_fns(task, int(image_size), float(disturb))
     max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=num_episodes, desc=f"{task} @{image_size}px", unit="ep", file=sys.stderr)
+    bar = None  # opened once the rollout step has compiled, so that its rate is the steady one
+    if not stats.compile_s:
+        log.info("%s: compiling the MJX rollout step at %d px (once per task and process)", task, image_size)
     try:
         for c0 in range(0, num_episodes, chunk):
             n = min(chunk, num_episodes - c0)
@@ -367,9 +365,15 @@ def iter_episodes(
             for t in range(max_steps):
                 state, es, rec = step(state, es)
                 records.append(rec)
-                if t == 0 and c0 == 0 and not stats.compile_s:
+                if t == 0 and c0 == 0:
                     jax.block_until_ready(rec)
-                    stats.compile_s = time.perf_counter() - t0
+                    stats.compile_s = stats.compile_s or time.perf_counter() - t0
+                    if progress:
+                        from tqdm import tqdm
+
+                        bar = tqdm(
+                            total=num_episodes, desc=f"{task} @{image_size}px", unit="ep", file=sys.stderr
+                        )
                 succ, failed = np.asarray(state.info["success_step"]), np.asarray(state.info["failed"])
                 if np.all(failed | ((succ >= 0) & (t >= succ + SETTLE_STEPS))):
                     break
@@ -596,7 +600,7 @@ def builtin_dataset(
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = cli.ArgumentParser(prog="mjx_envs.generate", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--task", action="append", required=True, help=f"repeatable; one of {sorted(mjx_envs.TASKS)}"
     )
@@ -622,7 +626,7 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")  # summary: print
+    cli.setup(a.verbosity, a.compile_cache)
     for t in a.task:
         if t not in mjx_envs.TASKS:
             p.error(f"unknown task {t!r}; available: {', '.join(sorted(mjx_envs.TASKS))}")

@@ -33,8 +33,8 @@ each task's episode limit (or `--max-steps`). A failed episode's first cause is 
 
 DIR holds experiment.json, data/, runs/<run>/{train/ (checkpoints, metrics.jsonl), export/, train.json,
 export.json}, eval/<row>/<task>.json (the full metrics), video/<row>/ (MP4s of the first
-`--video-envs` envs), cache/ (XLA compilations, shared by later commands; stage-1 corpora), and the
-table files.
+`--video-envs` envs), cache/ (stage-1 corpora; compiled programs go to JAX's persistent cache, see
+`sketcher_jax.cli`), and the table files.
 """
 
 from __future__ import annotations
@@ -46,13 +46,14 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+from sketcher_jax import cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -626,7 +627,7 @@ def _parser() -> argparse.ArgumentParser:
     from configs.base import VARIANTS
 
     rows = "\n".join(f"  {name:18s} {row.doc}" for name, row in ROWS.items())
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m train.experiment",
         description=__doc__.split("\n\n")[0],
         epilog=f"rows:\n{rows}",
@@ -740,19 +741,7 @@ def _resume_spec(workdir: Path, spec: dict) -> None:
         )
 
 
-def _enable_compile_cache(path: Path) -> None:
-    """Persistent XLA compilation cache under DIR/cache: every row compiles the same train step and agent
-    functions, and later commands (fresh processes) reuse them too."""
-    import jax
-
-    if not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the many small ones add up
-
-
 def main(argv=None) -> int:
-    import logging
-
     p = _parser()
     a = p.parse_args(argv)
     workdir = Path(a.workdir).expanduser().absolute()
@@ -770,11 +759,8 @@ def main(argv=None) -> int:
         exp = Experiment(workdir, spec, rows, Budget(a.time_budget), chunk=chunk, video_envs=a.video_envs)
         _resume_spec(workdir, spec)
     except UsageError as e:
-        p.print_usage(sys.stderr)
-        print(f"{p.prog}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    _enable_compile_cache(workdir / "cache" / "jax")
+        return cli.fail(p.prog, e)
+    cli.setup(a.verbosity, a.compile_cache)
     say(f"{workdir}: rows {', '.join(rows)}; tasks {', '.join(spec['tasks'])}")
     left = exp.execute()
     tab = write_table(workdir, spec)

@@ -8,16 +8,16 @@ number of devices (`checkpoints.load_export(path, shardings=...)`).
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from sketcher_jax import checkpoints
+from sketcher_jax import checkpoints, cli
 from sketcher_jax.models import ModelConfig
 
 ASSETS = ("tokenizer.model", "norm_stats.json", "config.json")
@@ -38,7 +38,7 @@ def latest_params(workdir: Path, *, ema: bool = False) -> tuple[dict, int]:
             state = restored.state
             key = "ema_params" if ema else "params"
             if state.get(key) is None:
-                raise ValueError(
+                raise checkpoints.ExportError(
                     f"checkpoint {step} has no {key} (train with optimizer.ema_decay > 0 for --ema)"
                 )
             return state[key], step
@@ -68,17 +68,22 @@ def export(
     return out
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description="Params-only export of a training run.")
+def main(argv=None) -> int:
+    ap = cli.ArgumentParser(prog="train.export", description="Params-only export of a training run.")
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--bf16", action="store_true", help="store parameters in bfloat16")
     ap.add_argument("--ema", action="store_true", help="export the EMA parameters")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
-    path = export(args.workdir, args.out, bf16=args.bf16, ema=args.ema, overwrite=args.overwrite)
-    print(f"exported to {path}")
+    cli.setup(args.verbosity, args.compile_cache)
+
+    def run() -> None:
+        path = export(args.workdir, args.out, bf16=args.bf16, ema=args.ema, overwrite=args.overwrite)
+        print(f"exported to {path}")
+
+    return cli.guard(ap.prog, run, (checkpoints.ExportError,))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -28,14 +28,16 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import optax
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
-from sketcher_jax import checkpoints, sharding
+from sketcher_jax import checkpoints, cli, sharding
+from sketcher_jax.checkpoints import ExportError
+from sketcher_jax.data import DatasetError
 from sketcher_jax.data.pipeline import device_put
 from sketcher_jax.models import LossWeights, SketcherModel
 from sketcher_jax.models.flops import train_flops_per_sample
-from train.checkpointing import Checkpointer
+from train.checkpointing import Checkpointer, CheckpointMismatchError
 from train.input import ConfigError, make_input, write_assets
 from train.metrics_log import MetricsLog
 from train.model import make_model
@@ -54,6 +56,9 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
     """Clear errors for values and combinations that cannot run."""
     if cfg.num_train_steps < 1 and cfg.num_epochs < 1:
         raise ConfigError("set num_train_steps >= 1 or num_epochs >= 1")
+    for key in ("batch_size", "checkpoint_every", "log_every", "keep_checkpoints"):
+        if cfg[key] < 1:
+            raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")
     if cfg.grad_accumulation < 1 or cfg.batch_size % cfg.grad_accumulation:
         raise ConfigError(
             f"batch_size={cfg.batch_size} must be a positive multiple of "
@@ -76,9 +81,6 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
         raise ConfigError(f"tokenizer_preset must be 'auto' or 'paligemma', got {cfg.tokenizer_preset!r}")
     if cfg.model.num_images != 3:
         raise ConfigError("model.num_images must be 3 (base, wrist, sketch image) for the built-in data")
-    for key in ("checkpoint_every", "log_every", "keep_checkpoints"):
-        if cfg[key] < 1:
-            raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")
     if cfg.stage not in (1, 2, 3):
         raise ConfigError(f"stage must be 1, 2 or 3, got {cfg.stage}")
     if cfg.eval_every < 0 or cfg.eval_num_envs < 1 or cfg.eval_max_steps < 0:
@@ -226,12 +228,18 @@ def loop(
     accum, rng = cfg.grad_accumulation, jax.random.key(cfg.seed + 1)
     start = int(state.step)
     last: dict = {}
-    with tqdm(total=total_micro, initial=start, desc="train", unit="step", dynamic_ncols=True) as bar:
+    bar = None  # starts after the first step, so that compilation is not counted as a step
+    try:
         for i in range(start, total_micro):
             state, m = update(state, device_put(next(data_iter), mesh), rng)
             rates.n += 1
-            bar.update(1)
             done = i + 1
+            if bar is None:
+                jax.block_until_ready(m)
+                rates.reset()
+                bar = tqdm(total=total_micro, initial=done, desc="train", unit="step", dynamic_ncols=True)
+            else:
+                bar.update(1)
             if done % cfg.log_every == 0 or done == total_micro:
                 m = jax.device_get(m)
                 last = {
@@ -251,6 +259,9 @@ def loop(
                 ckpt.save(done, state, data_iter, force=True)
                 break
             ckpt.save(done, state, data_iter, force=done == total_micro)
+    finally:
+        if bar is not None:
+            bar.close()
     return last
 
 
@@ -280,6 +291,15 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
         log.info("resumed from step %d in %s", at, ckpt.directory)
     write_assets(workdir, cfg, mcfg, tokenizer, data)
     update = make_update(cfg, model, tx, state, mesh)
+    log.info(
+        "training %s stage %d: steps %d-%d of batch %d (the first step compiles, %s)",
+        cfg.variant,
+        cfg.stage,
+        int(state.step) + 1,
+        steps * cfg.grad_accumulation,
+        cfg.batch_size,
+        "about 20 s on 2 CPU cores" if jax.default_backend() == "cpu" else "about a minute",
+    )
 
     evaluator = None
     if cfg.eval_every:
@@ -331,15 +351,15 @@ _PROCESS_ID = flags.DEFINE_integer("process_id", None, "multi-host elsewhere: th
 
 def main(argv) -> None:
     del argv
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if _WORKDIR.value is None:
-        raise app.UsageError("--workdir is required")
+        raise ConfigError("--workdir is required")
     if _DISTRIBUTED.value:
         jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     last = train(_CONFIG.value, _WORKDIR.value)
-    print(json.dumps(last))
+    keys = ("step", "loss", "text_loss", "action_loss", "token_accuracy", "gate_accuracy", "step_time")
+    print("final:", json.dumps({k: round(last[k], 5) for k in keys if k in last}))
 
 
 if __name__ == "__main__":
     flags.mark_flags_as_required(["config"])
-    app.run(main)
+    cli.run_absl(main, (ConfigError, DatasetError, ExportError, CheckpointMismatchError))

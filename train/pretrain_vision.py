@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import sys
 import time
 from pathlib import Path
 
@@ -31,11 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from absl import app, flags
+from absl import flags
 from ml_collections import config_flags
 
-from sketcher_jax import checkpoints, sharding
-from sketcher_jax.data import EpisodeReader
+from sketcher_jax import checkpoints, cli, sharding
+from sketcher_jax.data import DatasetError, EpisodeReader
 from sketcher_jax.data.samples import resize
 from sketcher_jax.models import ModelConfig, siglip
 from sketcher_jax.sketch import SketchError, parse
@@ -200,23 +199,19 @@ def main(argv) -> None:
     del argv
     F = flags.FLAGS
     cfg = F.config
-    try:
-        _, model = make_model(cfg)
-        data = grounding_frames(F.data, model.config.vision.image_size, F.frames)
-        params = jax.device_get(model.init(jax.random.key(cfg.seed)))  # what train.main starts from
-        params["img"], rows = pretrain_vision(
-            model,
-            data,
-            params["img"],
-            steps=F.steps,
-            batch_size=F.batch,
-            lr=F.lr,
-            held_out=F.held_out,
-            seed=cfg.seed,
-        )
-    except (ValueError, FileNotFoundError) as e:  # ConfigError, DatasetError and bad sizes are ValueErrors
-        print(f"pretrain_vision: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    _, model = make_model(cfg)
+    data = grounding_frames(F.data, model.config.vision.image_size, F.frames)
+    params = jax.device_get(model.init(jax.random.key(cfg.seed)))  # what train.main starts from
+    params["img"], rows = pretrain_vision(
+        model,
+        data,
+        params["img"],
+        steps=F.steps,
+        batch_size=F.batch,
+        lr=F.lr,
+        held_out=F.held_out,
+        seed=cfg.seed,
+    )
     extra = {"pretrain_vision": {"data": str(F.data), "labels": list(data.labels), "log": rows}}
     out = checkpoints.save_export(F.out, params, model.config, extra=extra, overwrite=True)
     print(json.dumps({"export": str(out), **rows[-1]}))
@@ -224,4 +219,4 @@ def main(argv) -> None:
 
 if __name__ == "__main__":
     _define_flags()
-    app.run(main)
+    cli.run_absl(main, (ValueError, DatasetError))  # ConfigError and bad sizes are ValueErrors

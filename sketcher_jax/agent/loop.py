@@ -11,7 +11,9 @@ At every control step every env reads the gate, all together in one batched mode
     oracle callback `on_sketch` may replace the sketch. The sketch is then drawn on the current ego
     view, the finished subtask goes to the history, and the env decides again (now with the new
     sketch image and subtask) until it acts; after `max_reasoning_per_step` reasonings in a row the
-    action gate is forced (counted).
+    action gate is forced (counted). After a fallback the env acts through one executed chunk
+    (`fallback_hold` steps) before its gate is read again: the same frame would fail the same way, and
+    a reasoner that cannot write a valid sketch would otherwise decode at every step.
 The gate is read at every step, not only when a chunk runs out, because training labels <BOR> exactly
 on the frames where a subtask starts or the scene changes (`data.samples`): an agent that looked only
 every chunk would reason a few frames late, with a memory and a frame training never paired with a
@@ -57,6 +59,8 @@ class AgentConfig:
       temperature: reasoning decode temperature of the first attempt (0 = greedy).
       retries: extra attempts, sampled at `retry_temperature`, for a malformed / invalid generation.
       max_reasoning_per_step: reasonings in a row before the action gate is forced.
+      fallback_hold: control steps after a fallback (no usable sketch after the retries) during which
+        the env acts without reading the gate; None: one executed chunk (`replan_every` or H); 0: none.
       clip_sketch: clamp sketch coordinates that overshoot the image by a little (`validate(clip=)`).
       ablate: None, "no_sketch" (the sketch image shows the view with nothing drawn) or "task_level"
         (only the first sketch of an episode is kept; later reasoning updates the text only).
@@ -67,16 +71,17 @@ class AgentConfig:
     retries: int = 2
     retry_temperature: float = 0.7
     max_reasoning_per_step: int = 2
+    fallback_hold: int | None = None
     clip_sketch: bool = True
     ablate: str | None = None
 
     def __post_init__(self):
         if self.replan_every is not None and self.replan_every < 1:
             raise ValueError(f"replan_every must be >= 1 or None, got {self.replan_every}")
-        if self.retries < 0 or self.max_reasoning_per_step < 1:
+        if self.retries < 0 or self.max_reasoning_per_step < 1 or (self.fallback_hold or 0) < 0:
             raise ValueError(
-                f"retries must be >= 0 and max_reasoning_per_step >= 1, got {self.retries}, "
-                f"{self.max_reasoning_per_step}"
+                f"retries must be >= 0, max_reasoning_per_step >= 1 and fallback_hold >= 0 or None, got "
+                f"{self.retries}, {self.max_reasoning_per_step}, {self.fallback_hold}"
             )
         if self.ablate not in (None, *ABLATIONS):
             raise ValueError(f"ablate must be one of {ABLATIONS} or None, got {self.ablate!r}")
@@ -95,6 +100,7 @@ class EnvMemory:
     queue: np.ndarray | None = None  # f32[n, A] actions still to execute
     mode: str = "none"  # last gate: "reasoning" / "action"
     streak: int = 0  # reasonings in a row
+    hold: int = 0  # control steps left in which the gate is not read (after a fallback)
 
 
 COUNTERS = (
@@ -172,15 +178,19 @@ class SketchAgent:
         chunk f32[B, n, action_dim] (n = `replan_every` or the horizon) for clients that execute
         chunks themselves (the openpi protocol). Actions left over from `act` are dropped; the queues
         are empty afterwards."""
-        self._fill(base, wrist, state, extras, fresh=True)
+        self._fill(base, wrist, state, extras, fresh=True, steps=self._chunk_len)
         out = np.stack([m.queue for m in self.memory])
         for m in self.memory:
             m.queue = m.queue[:0]
         return out
 
-    def _fill(self, base, wrist, state, extras, *, fresh: bool):
+    @property
+    def _chunk_len(self) -> int:
+        return self.config.replan_every or self.policy.horizon
+
+    def _fill(self, base, wrist, state, extras, *, fresh: bool, steps: int = 1):
         """Every env decides (batched) until it acts; then each has queued actions. `fresh` drops the
-        queues first."""
+        queues first; `steps` control steps are covered (a fallback's hold counts down by them)."""
         if len(base) != len(self.memory):
             raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
         base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
@@ -191,6 +201,8 @@ class SketchAgent:
                 m.queue = None
         while need.any():
             need &= ~self._decide(base, wrist, state, need, extras)
+        for m in self.memory:
+            m.hold = max(m.hold - steps, 0)
         return base, wrist, state
 
     def _batch(self, base, wrist, state):
@@ -211,7 +223,7 @@ class SketchAgent:
         p, cfg, cnt = self.policy, self.config, self.counts
         t0 = time.perf_counter()
         batch = self._batch(base, wrist, state)
-        stuck = np.array([m.streak >= cfg.max_reasoning_per_step for m in self.memory])
+        stuck = np.array([m.streak >= cfg.max_reasoning_per_step or m.hold > 0 for m in self.memory])
         force = need & (stuck | (not p.ablation.reasoning))
         t1 = time.perf_counter()
         cache, logits, gate, mstate = jax.block_until_ready(p.decide(p.params, batch, force))
@@ -234,7 +246,7 @@ class SketchAgent:
             chunk = np.asarray(p.act(p.params, cache, mstate, self._next_key()))
             self.timers["action_s"] += time.perf_counter() - t
             actions = p.env_actions(chunk, self.action_dim, state)
-            n = cfg.replan_every or p.horizon
+            n = self._chunk_len
             for i in np.flatnonzero(renew):
                 self.memory[i].queue = actions[i, :n]
             cnt["action_chunks"] += renew
@@ -273,8 +285,9 @@ class SketchAgent:
         for i in np.flatnonzero(rows):
             m = self.memory[i]
             m.streak += 1
-            if i not in results:  # keep the previous sketch and subtask; act on them
+            if i not in results:  # keep the previous sketch and subtask; act on them for a while
                 m.streak = cfg.max_reasoning_per_step
+                m.hold = self._chunk_len if cfg.fallback_hold is None else cfg.fallback_hold
                 continue
             r, sketch = results[i]
             sketch, subtask = self._human(i, sketch, r.subtask, base[i], wrist[i], state[i], extras, W, H)

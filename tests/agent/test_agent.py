@@ -219,6 +219,20 @@ def test_malformed_sketch_retries_then_keeps_the_previous_sketch(policy):
     assert agent.counts["forced_actions"][0] == 1  # acted on the kept sketch right away
 
 
+@pytest.mark.parametrize("hold", [None, 0])
+def test_after_a_fallback_the_env_acts_through_its_chunk_before_reading_the_gate(policy, hold):
+    """A reasoner that never writes a usable sketch decodes once per executed chunk (default hold),
+    not at every step; `fallback_hold=0` reads the gate again at the next step."""
+    H = policy.horizon
+    texts = {i: ["no fields at all"] * (2 * H) for i in range(B)}
+    agent = fresh(policy, [[True, False, False]], texts, config={"retries": 0, "fallback_hold": hold})
+    for _ in range(H + 1):
+        agent.act(*obs())
+    calls = agent.counts["reasoning_calls"].tolist()
+    assert calls == ([2, 0, 0] if hold is None else [H + 1, 0, 0])  # steps 0 and H, or every step
+    assert agent.counts["fallbacks"][0] == calls[0] and agent.counts["action_chunks"][0] == calls[0]
+
+
 def test_gate_stuck_on_reasoning_is_forced_to_act(policy):
     agent = fresh(
         policy,

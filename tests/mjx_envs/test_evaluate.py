@@ -11,6 +11,7 @@ import pytest
 
 import mjx_envs
 from mjx_envs import evaluate, sketch_gt
+from mjx_envs import video as video_mod
 from mjx_envs.evaluate import CAUSES, GroundTruthSketcher, StepRecord, attribute_failure, sketch_on_target
 from mjx_envs.generate import _integer_pixels
 from sketcher_jax.sketch import Sketch
@@ -31,7 +32,7 @@ def test_expert_metrics_and_video(tmp_path):
     cap = cv2.VideoCapture(str(video / "place_a2b_left_env0.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
     ok, img = cap.read()
-    assert ok and img.shape[:2] == (224 + 36, 224)
+    assert ok and img.shape[:2] == (224 + video_mod.CAPTION_H, 224)
 
 
 # -- failure attribution on hand-made records ------------------------------------------------------------
@@ -202,3 +203,18 @@ def test_attribution_in_the_closed_loop():
     # every accepted plan is replaced (the GT sketch has unrounded coordinates): envs 0, 1 and 2
     assert m["hitl"] == "GroundTruthSketcher" and m["hitl_corrections"] == 3
     assert np.all(np.asarray(m["subtask_completion"]) == 0.0)  # 2 steps never finish a task
+
+
+def test_video_caption_wraps_to_the_frame():
+    """Captions fit the frame's width on at most CAPTION_LINES lines, words intact, overflow marked."""
+    text = (
+        "place the red block to the left of the blue block, then stack the green block on the yellow block "
+        * 2
+    )
+    lines = video_mod.wrap(text, 216)
+    assert 1 < len(lines) <= video_mod.CAPTION_LINES and lines[-1].endswith("...")
+    assert all(cv2.getTextSize(s, video_mod.FONT, video_mod.SCALE, 1)[0][0] <= 216 for s in lines)
+    assert text.startswith(" ".join(lines).removesuffix("...").rstrip())
+    assert video_mod.wrap("pick the red block", 216) == ["pick the red block"]
+    small, big = (video_mod.frame(np.zeros((64, 64, 3), np.uint8), None, c, "step 1") for c in ("", text))
+    assert small.shape == big.shape  # one frame size per video, whatever the caption

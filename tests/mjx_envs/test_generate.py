@@ -57,6 +57,7 @@ def test_shapes_annotation_sketches_and_text(episodes):
             assert s.text.startswith("place the ") and "to the left of the" in s.text
             assert s.temporal.strip() and s.spatial.strip()
             assert ep.language_instruction in s.temporal and s.text in s.temporal
+            assert not any(f" {w} a " in f" {s.temporal} {s.spatial} " for w in ("the", "a", "an"))
             sk = validate(parse(s.sketch), SIZE, SIZE)
             assert len(sk.boxes) == len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
             (x1, y1, x2, y2), (px, py) = sk.boxes[0], sk.points[0]

@@ -242,3 +242,19 @@ def test_init_from_an_export_and_stop_event(dataset, reference, tmp_path):
     first = losses(tmp_path / "run")[1]
     ref = losses(reference[0])
     assert first < 0.8 * ref[1], (first, ref[1], ref[STEPS])
+
+
+def test_export_cli_is_quiet_unless_asked(reference, tmp_path):
+    """Orbax's and absl's INFO lines stay out of a CLI's output unless --verbosity=1 asks for them."""
+
+    def export_output(*extra):
+        env = dict(os.environ, JAX_PLATFORMS="cpu", SKETCHER_COMPILE_CACHE="0")
+        cmd = [sys.executable, "-m", "train.export", "--workdir", str(reference[0]), "--overwrite", *extra]
+        proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return [line for line in (proc.stdout + proc.stderr).splitlines() if line.strip()]
+
+    quiet = export_output("--out", str(tmp_path / "quiet"))
+    assert quiet == [f"exported to {tmp_path / 'quiet'}"], quiet
+    verbose = export_output("--out", str(tmp_path / "verbose"), "--verbosity=1")
+    assert len(verbose) > 3 and any("checkpoint" in line.lower() for line in verbose[:-1]), verbose
