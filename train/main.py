@@ -291,15 +291,19 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
         log.info("resumed from step %d in %s", at, ckpt.directory)
     write_assets(workdir, cfg, mcfg, tokenizer, data)
     update = make_update(cfg, model, tx, state, mesh)
-    log.info(
-        "training %s stage %d: steps %d-%d of batch %d (the first step compiles, %s)",
-        cfg.variant,
-        cfg.stage,
-        int(state.step) + 1,
-        steps * cfg.grad_accumulation,
-        cfg.batch_size,
-        "about 20 s on 2 CPU cores" if jax.default_backend() == "cpu" else "about a minute",
-    )
+    total, at = steps * cfg.grad_accumulation, int(state.step)
+    if at >= total:
+        log.info("%s already holds step %d of %d: nothing to train", workdir, at, total)
+    else:
+        log.info(
+            "training %s stage %d: steps %d-%d of batch %d (the first step compiles, %s)",
+            cfg.variant,
+            cfg.stage,
+            at + 1,
+            total,
+            cfg.batch_size,
+            "about 20 s on 2 CPU cores" if jax.default_backend() == "cpu" else "about a minute",
+        )
 
     evaluator = None
     if cfg.eval_every:
@@ -321,7 +325,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
                 metrics_log=metrics_log,
                 evaluator=evaluator,
                 rates=rates,
-                total_micro=steps * cfg.grad_accumulation,
+                total_micro=total,
                 stop=stop_event,
             )
     finally:
@@ -357,7 +361,8 @@ def main(argv) -> None:
         jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     last = train(_CONFIG.value, _WORKDIR.value)
     keys = ("step", "loss", "text_loss", "action_loss", "token_accuracy", "gate_accuracy", "step_time")
-    print("final:", json.dumps({k: round(last[k], 5) for k in keys if k in last}))
+    if last:
+        print("final:", json.dumps({k: round(last[k], 5) for k in keys if k in last}))
 
 
 if __name__ == "__main__":
