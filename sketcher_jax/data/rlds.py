@@ -45,17 +45,16 @@ one line and exits 2.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
-import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sketcher_jax import cli
 from sketcher_jax.atomic import atomic_directory
 from sketcher_jax.data.episodes import Annotation, DatasetError, Episode, write_dataset
 
@@ -511,23 +510,34 @@ def convert(
     image_size: int | None = None,
     max_episodes: int | None = None,
     overwrite: bool = False,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """RLDS dataset at `src` -> our episode dataset at `out` (`write_dataset`, with norm stats); images
-    optionally resized to `image_size` squares. Returns the dataset info."""
+    optionally resized to `image_size` squares; `progress` shows a bar over episodes. Returns the
+    dataset info."""
     from sketcher_jax.data.samples import resize
 
     reader = RLDSReader(src, mapping=mapping, split=split)
 
     def stream():
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=max_episodes, desc="convert", unit="ep")
         for i, ep in enumerate(reader):
             if max_episodes is not None and i >= max_episodes:
-                return
+                break
+            if bar is not None:
+                bar.update(1)
             if image_size is not None:
                 ep = ep.replace(
                     base_rgb=np.stack([resize(x, image_size) for x in ep.base_rgb]),
                     wrist_rgb=np.stack([resize(x, image_size) for x in ep.wrist_rgb]),
                 )
             yield ep
+        if bar is not None:
+            bar.close()
 
     name = os.path.basename(os.path.dirname(reader.path)) or os.path.basename(reader.path)
     return write_dataset(out, stream(), overwrite=overwrite, name=f"rlds_{name}")
@@ -550,7 +560,9 @@ def show(src: str | os.PathLike, *, mapping: RLDSMapping | str = LIBERO, split: 
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description="RLDS (TFDS format) datasets -> sketcher episode datasets")
+    p = cli.ArgumentParser(
+        prog="sketcher_jax.data.rlds", description="RLDS (TFDS format) datasets -> sketcher episode datasets"
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("convert", help="convert an RLDS dataset into a sketcher episode dataset")
     c.add_argument("--src", required=True, help="TFDS dataset directory (holds dataset_info.json)")
@@ -560,11 +572,13 @@ def main(argv=None) -> int:
     c.add_argument("--image-size", type=int, default=None, help="resize both views to N x N")
     c.add_argument("--max-episodes", type=int, default=None)
     c.add_argument("--overwrite", action="store_true")
+    c.add_argument("--no-progress", action="store_true")
     s = sub.add_parser("show", help="print the features of a TFDS dataset and the mapping's view of it")
     s.add_argument("--src", required=True, help="TFDS dataset directory (holds dataset_info.json)")
     s.add_argument("--mapping", default="libero", help=f"{sorted(MAPPINGS)} or a JSON file of RLDSMapping")
     s.add_argument("--split", default=SPLIT)
     a = p.parse_args(argv)
+    cli.setup(a.verbosity, compile_cache=False)
     try:
         if a.cmd == "convert":
             info = convert(
@@ -575,13 +589,13 @@ def main(argv=None) -> int:
                 image_size=a.image_size,
                 max_episodes=a.max_episodes,
                 overwrite=a.overwrite,
+                progress=not a.no_progress,
             )
             print(f"wrote {info['num_episodes']} episodes ({info['num_steps']} steps) to {a.out}")
         else:
             show(a.src, mapping=a.mapping, split=a.split)
     except (DatasetError, ValueError, FileExistsError) as e:  # user errors: bad path, dataset or mapping
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return cli.fail(p.prog, e)
     return 0
 
 

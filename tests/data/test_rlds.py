@@ -269,7 +269,7 @@ def test_show_prints_features_and_episode_0(libero_dir, capsys):
 def _cli_error(argv, capsys) -> str:
     assert rlds.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert 1 <= len(err) <= 2 and err[0].startswith("error: "), err
+    assert 1 <= len(err) <= 2 and err[0].startswith("sketcher_jax.data.rlds: error: "), err
     return "\n".join(err)
 
 
