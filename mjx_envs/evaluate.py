@@ -256,7 +256,8 @@ def _record(env, writer: VideoWriter, state, ego, gt, agent, status: str) -> Non
     for i in writer.frames:
         if agent is not None:
             m = agent.memory[i]
-            sketch, caption, mode = m.sketch, m.subtask or "(no subtask yet)", f"{status} | {m.mode}"
+            idle = "(no subtask yet)" if agent.policy.ablation.reasoning else "(action-only: no reasoning)"
+            sketch, caption, mode = m.sketch, m.subtask or idle, f"{status} | {m.mode}"
         else:
             k = min(int(sub[i]), env.task.num_subtasks - 1)
             sketch = _gt_sketch(env, gt, i)
