@@ -16,7 +16,7 @@ import logging
 import os
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 VERBOSITY_ENV = "SKETCHER_VERBOSITY"
 COMPILE_CACHE_ENV = "SKETCHER_COMPILE_CACHE"  # "0": off; a path: the cache directory
@@ -140,11 +140,7 @@ def guard(prog: str, fn: Callable[[], int | None], errors: tuple[type[BaseExcept
         return fail(prog, e)
 
 
-def run_absl(
-    main: Callable[[list[str]], int | None],
-    errors: tuple[type[BaseException], ...],
-    argv: Sequence[str] | None = None,
-) -> None:
+def run_absl(main: Callable[[list[str]], int | None], errors: tuple[type[BaseException], ...]) -> None:
     """`absl.app.run(main)` with flag and config-file mistakes (unknown key, unknown variant, bad value)
     and `errors` raised by `main` reported in one line, exit code 2."""
     from absl import app, flags
@@ -172,4 +168,4 @@ def run_absl(
         setup(flags.FLAGS["verbosity"].value, flags.FLAGS["compile_cache"].value)
         return guard(prog, lambda: main(args), errors)
 
-    app.run(wrapped, argv=list(argv) if argv is not None else None, flags_parser=parse)
+    app.run(wrapped, flags_parser=parse)

@@ -236,7 +236,8 @@ def loop(
             done = i + 1
             if bar is None:
                 jax.block_until_ready(m)
-                rates.reset()
+                if done % cfg.log_every and done != total_micro:
+                    rates.reset()  # rates from the next log on are steady-state (compile excluded)
                 bar = tqdm(total=total_micro, initial=done, desc="train", unit="step", dynamic_ncols=True)
             else:
                 bar.update(1)
