@@ -7,8 +7,12 @@
 # call on the same warm machine reuses the data and every export already there. PT_STEPS > 0 first
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
 # stops after stage 1 and its grounding report; S1_EXTRA / S3_EXTRA add stage-1 / stage-3 overrides (both
-# stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). Everything lands in $OUT/a2b.tgz
-# (re-packed after every phase, so a cut-off call still brings back what finished).
+# stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
+# noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
+# episodes stay clean). RESUME=1 (a second call on the same warm machine) resumes both stage-3 runs from
+# their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates again.
+# Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
+# finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
 set -uo pipefail
@@ -27,7 +31,7 @@ el "data: ${TASKS[*]} x $EPISODES train + $HELDOUT held-out episodes at $SIZE px
 [ -d $R/data/train ] && el "data: reusing $R/data" || {
 for t in "${TASKS[@]}"; do
   python -m mjx_envs.generate --task $t --episodes $EPISODES --out $R/data/$t --image-size $SIZE --chunk 200 \
-    --no-progress > $O/gen_$t.log 2>&1 &
+    --action-noise ${NOISE:-0} --no-progress > $O/gen_$t.log 2>&1 &
   python -m mjx_envs.generate --task $t --episodes $HELDOUT --out $R/data/heldout_$t --image-size $SIZE \
     --seed 7 --chunk 200 --no-progress > $O/gen_heldout_$t.log 2>&1 &
 done
@@ -43,7 +47,9 @@ EOF
 }
 
 train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = config overrides
-  [ -d $R/$1/export ] && { el "train $1: reusing $R/$1/export (a previous call on this machine)"; return; }
+  if (( ${RESUME:-0} )); then el "train $1: resuming from its checkpoint (a previous call on this machine)"
+  elif [ -d $R/$1/export ]; then el "train $1: reusing $R/$1/export (a previous call on this machine)"; return
+  fi
   timeout -s TERM $(left $2) python -m train.main --config configs/stage$3.py:$VARIANT --workdir $R/$1 \
     --config.data.path=$R/data/train --config.num_train_steps=$STEPS --config.log_every=100 \
     --config.checkpoint_every=100000 --config.tensorboard=False --config.data.episode_cache=2100 \
@@ -94,6 +100,7 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
   [ $t = ${TASKS[0]} ] || continue
   on gt_upper && ev gt_upper full $t --hitl gt &
   (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
+  (( BASELINE )) && on pi0_baseline_replan && ev pi0_baseline_replan$REPLAN pi0_baseline $t --replan-every $REPLAN &
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
   on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
@@ -108,6 +115,7 @@ print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report
 EOF
 }
 diagnose full heldout_${TASKS[0]} &
+(( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
 (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
 wait
 head -n 12 $O/diagnostics_*.txt

@@ -34,6 +34,7 @@ VMAX = 0.035  # max change of the commanded position per control step (m)
 YAW_MAX = 0.2  # max change of the commanded yaw per control step (rad)
 TIMEOUT = (40, 20, 0, 20, 40, 20, 0, 20, 0)  # per phase, control steps
 WAIT = (0, 0, 4, 0, 0, 0, 3, 0, 0)  # fixed-duration phases
+NOISE_HOLD = 5  # control steps between the knots of the injected demonstration noise
 
 
 @struct.dataclass
@@ -138,3 +139,21 @@ def act(env, state, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     )
     action = jnp.concatenate([cmd, grip[None]])
     return action, new
+
+
+def noisy(action: jax.Array, prev_cmd: jax.Array, rng: jax.Array, step: jax.Array, sigma: float) -> jax.Array:
+    """The action to execute when demonstrating with injected noise (DART), for one env.
+
+    The commanded x, y, z get a smooth random offset (knots of N(0, sigma^2) m every `NOISE_HOLD`
+    steps, linearly interpolated; drawn from the episode key `rng` and the step), scaled by how fast the
+    expert moves its command (|action - prev_cmd| / VMAX, at most 1). So the offset vanishes where the
+    expert holds still or closes in on a waypoint, and its phase checks (which read the measured tool
+    centre point) still pass. The label to record stays the clean `action`: the visited states leave the
+    clean path and the labels lead back to it, which is what a cloned policy needs after its own errors.
+    """
+    k = step // NOISE_HOLD
+    frac = (step % NOISE_HOLD).astype(jnp.float32) / NOISE_HOLD
+    z0, z1 = (jax.random.normal(jax.random.fold_in(rng, i), (3,)) for i in (k, k + 1))
+    speed = jnp.clip(jnp.linalg.norm(action[:3] - prev_cmd[:3]) / VMAX, 0.0, 1.0)
+    offset = sigma * speed * ((1.0 - frac) * z0 + frac * z1)
+    return jnp.asarray(action).at[:3].add(offset)

@@ -1,7 +1,8 @@
 """Annotated expert demonstrations from the MJX tabletop suite, written as a sketcher episode dataset.
 
     python -m mjx_envs.generate --task place_a2b_left [--task stack_blocks ...] --episodes 100 --out DIR \
-        [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--disturb P] [--overwrite] [--no-progress]
+        [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--disturb P] [--action-noise M] \
+        [--overwrite] [--no-progress]
 
 Why: the model trains on (ego + wrist images, proprio, action) trajectories annotated with subtasks,
 Visual Sketches and reasoning. In simulation all of that comes from ground truth, so no automatic
@@ -24,6 +25,11 @@ moved mid-episode (the expert replans); that step is recorded as a scene change 
 (`Annotation.scene_changes`), which makes it a reasoning sample (re-plan of the running subtask), with
 its own plan (`Annotation.replans`): the ground-truth sketch and reasoning at that step, where the
 moved object now is.
+
+Noise injection (`--action-noise M`, metres; DART): the executed command gets a smooth random offset
+of scale M while the expert moves (`expert.noisy`), and the frame records the clean command. A cloned
+policy then sees states off the clean path labelled with the way back, which it needs in closed loop,
+where its own errors take it off that path.
 
 Determinism: episode i of a task depends only on (seed, task, i) (its env key is folded in, its text
 paraphrases come from a numpy generator seeded likewise), so the same seed gives identical arrays.
@@ -75,25 +81,30 @@ from sketcher_jax.sketch import SketchError
 log = logging.getLogger(__name__)
 
 SETTLE_STEPS = 4  # frames kept after the first successful state (the gripper opening / retreating)
+NOISE_STREAM = 0x0D0A  # folded into the episode key for the injected action noise (disturbances use 1)
+MAX_ACTION_NOISE = 0.05  # m: beyond it the expert's grasps mostly fail
 GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the episodes change
 
 
 # -- compiled rollout ---------------------------------------------------------------------------------
 
 
-def rollout_fns(task: str, image_size: int, disturb: float = 0.0, masks: bool = False):
+def rollout_fns(
+    task: str, image_size: int, disturb: float = 0.0, masks: bool = False, action_noise: float = 0.0
+):
     """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
-    and (task, image size, disturbance probability, masks). With `masks`, every record also holds
-    "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation sees;
-    `sketcher_jax.data.agreement`).
+    and (task, image size, disturbance probability, masks, action noise). With `masks`, every record
+    also holds "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation
+    sees; `sketcher_jax.data.agreement`). With `action_noise` > 0 (m) the executed action carries the
+    expert's injected noise (`expert.noisy`) while the record keeps the clean action.
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
-    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks))
+    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks), float(action_noise))
 
 
 @functools.cache
-def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool):
+def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, action_noise: float):
     from mjx_envs.render import Renderer
 
     env = mjx_envs.make(task, image_width=image_size, image_height=image_size, disturb_prob=disturb)
@@ -113,8 +124,13 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool):
         gt = sketch_gt.gt_arrays(env, s)
         k = env.current_subtask(s.info)
         obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
+        prev_cmd = es.cmd
         action, es = expert.act(env, s, es)
-        nxt = env.step(s, action)
+        executed = action
+        if action_noise > 0:
+            rng = jax.random.fold_in(s.info["rng"], NOISE_STREAM)
+            executed = expert.noisy(action, prev_cmd, rng, s.info["step"], action_noise)
+        nxt = env.step(s, executed)
         rec = {
             "base_rgb": images[scene.EGO_CAMERA]["rgb"],
             "wrist_rgb": images[scene.WRIST_CAMERA]["rgb"],
@@ -331,6 +347,7 @@ def iter_episodes(
     progress: bool = True,
     stats: GenerationStats | None = None,
     disturb: float = 0.0,
+    action_noise: float = 0.0,
 ) -> Iterator[Episode]:
     """Generates lazily (chunk by chunk) what `generate_episodes` returns; fills `stats` on the way.
 
@@ -345,10 +362,12 @@ def iter_episodes(
         )
     if not 0.0 <= disturb <= 1.0:
         raise ValueError(f"disturb (probability per episode) must be in [0, 1], got {disturb}")
+    if not 0.0 <= action_noise <= MAX_ACTION_NOISE:
+        raise ValueError(f"action_noise (m) must be in [0, {MAX_ACTION_NOISE}], got {action_noise}")
     stats = stats if stats is not None else GenerationStats(task)
     stats.requested += num_episodes
     t_start = time.perf_counter()
-    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb))
+    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb), action_noise=float(action_noise))
     max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
     bar = None  # opened once the rollout step has compiled, so that its rate is the steady one
@@ -421,12 +440,14 @@ def generate_episodes(
     max_steps: int | None = None,
     progress: bool = True,
     disturb: float = 0.0,
+    action_noise: float = 0.0,
 ) -> list[Episode]:
     """`num_episodes` expert rollouts of `task` as annotated `Episode`s, minus the dropped ones.
 
     Images are `image_size` square (ego = base_rgb, the sketch frame; wrist = wrist_rgb); `chunk` envs
     run per compiled batch; `max_steps` defaults to the env's (`TabletopEnv.max_steps`); `disturb` is the
-    probability of a disturbance per episode. Same arguments -> identical episodes.
+    probability of a disturbance per episode; `action_noise` the scale (m) of the injected demonstration
+    noise (module docstring). Same arguments -> identical episodes.
     """
     stats = GenerationStats(task)
     episodes = list(
@@ -440,6 +461,7 @@ def generate_episodes(
             progress=progress,
             stats=stats,
             disturb=disturb,
+            action_noise=action_noise,
         )
     )
     log.info(stats.summary())
@@ -464,6 +486,7 @@ def write_generated(
     progress: bool = True,
     name: str = "",
     disturb: float = 0.0,
+    action_noise: float = 0.0,
     format: str = "sketcher",
 ) -> tuple[dict, list[GenerationStats]]:
     """Generates every task's episodes into one dataset at `out`, streamed and written atomically.
@@ -495,6 +518,7 @@ def write_generated(
                 progress=progress,
                 stats=st,
                 disturb=disturb,
+                action_noise=action_noise,
             )
             log.info(st.summary())
 
@@ -618,6 +642,14 @@ def main(argv=None) -> int:
         help="probability per episode of a disturbance (an object moved mid-episode; a scene change)",
     )
     p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="scale (m) of the noise injected into the executed commands while the expert moves (DART); "
+        "frames record the clean commands",
+    )
+    p.add_argument(
         "--format",
         choices=("sketcher", "rlds"),
         default="sketcher",
@@ -632,6 +664,8 @@ def main(argv=None) -> int:
             p.error(f"unknown task {t!r}; available: {', '.join(sorted(mjx_envs.TASKS))}")
     if not 0.0 <= a.disturb <= 1.0:
         p.error(f"--disturb must be a probability in [0, 1], got {a.disturb}")
+    if not 0.0 <= a.action_noise <= MAX_ACTION_NOISE:
+        p.error(f"--action-noise must be in [0, {MAX_ACTION_NOISE}] m, got {a.action_noise}")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"{a.out} exists (pass --overwrite to replace it)")
     t0 = time.perf_counter()
@@ -646,6 +680,7 @@ def main(argv=None) -> int:
         overwrite=a.overwrite,
         progress=not a.no_progress,
         disturb=a.disturb,
+        action_noise=a.action_noise,
         format=a.format,
     )
     for st in stats:

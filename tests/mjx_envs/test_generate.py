@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import mjx_envs
-from mjx_envs import generate, sketch_gt
+from mjx_envs import expert, generate, sketch_gt
 from mjx_envs.env import ACTION_DIM, PROPRIO_DIM
 from sketcher_jax.data import EpisodeReader, SampleBuilder, SampleConfig, read_info
 from sketcher_jax.sketch import box_iou, parse, validate
@@ -134,6 +134,31 @@ def test_same_seed_identical_arrays(episodes):
     assert len(again) == N
     for a, b in zip(episodes, again):
         _same(a, b)
+
+
+def test_noise_vanishes_where_the_expert_holds_still():
+    rng, action = jax.random.PRNGKey(0), np.array([0.1, 0.0, 0.1, 0.0, 1.0], np.float32)
+    still = expert.noisy(action, action[:4], rng, np.int32(3), 0.02)
+    np.testing.assert_array_equal(still, action)
+    moving = expert.noisy(action, action[:4] - np.array([expert.VMAX, 0, 0, 0]), rng, np.int32(3), 0.02)
+    assert 0 < np.abs(moving - action)[:3].max() < 0.1 and np.all(moving[3:] == action[3:])  # xyz only
+
+
+def test_action_noise_leaves_the_path_and_labels_the_way_back(episodes):
+    """With injected noise the expert still succeeds; the states leave the clean episode's path (same
+    seeds), while the recorded labels stay the clean commands (they move at most VMAX per step)."""
+
+    def lag(e):  # mean distance of the tool centre point from the command sent on the step before
+        return np.abs(e.state[1:, :3] - e.action[:-1, :3]).mean()
+
+    noisy = generate.generate_episodes(TASK, N, **KW, action_noise=0.03)
+    assert len(noisy) == N
+    for clean, ep in zip(episodes, noisy):
+        np.testing.assert_array_equal(clean.base_rgb[0], ep.base_rgb[0])  # the same scene at reset
+        assert np.abs(np.diff(ep.action[:, :3], axis=0)).max() <= expert.VMAX + 1e-6
+        assert lag(ep) > 1.5 * lag(clean)
+    with pytest.raises(ValueError, match="action_noise"):
+        generate.generate_episodes(TASK, N, **KW, action_noise=-0.01)
 
 
 def test_cli_writes_a_readable_dataset(episodes, tmp_path, capsys):
