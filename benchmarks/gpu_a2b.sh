@@ -123,8 +123,8 @@ python - $O <<'EOF'
 import glob, json, sys
 for f in sorted(glob.glob(f"{sys.argv[1]}/eval_*.json")):
     m = json.load(open(f))
-    keys = ("success_rate", "success_ci95", "subtask_completion", "failures", "parse_failures", "fallbacks",
-            "reasoning_calls_per_episode")
+    keys = ("success_rate", "success_ci95", "subtask_completion", "grasp_funnel", "failures", "parse_failures",
+            "fallbacks", "reasoning_calls_per_episode")
     print(f.rsplit("/", 1)[-1], {k: m.get(k) for k in keys})
     if "open_loop" in m:
         print(json.dumps(m["open_loop"], indent=None)[:3000])

@@ -23,6 +23,12 @@ Failure attribution (agent only): every failed episode gets the first cause, in 
 `CAUSES` (see `attribute_failure`): the agent's counters and memory are read after each control step
 and compared with the ground truth of that step; metrics hold `failure_causes` (per episode, None for
 a success) and `failures` ({cause: count}).
+
+Grasp funnel (expert and agent): `grasp_funnel` holds the share of episodes that ever got each stage
+of grasping their current subtask's object, in order (each stage implies the ones before): `reach`
+(tool centre point within `REACH_M` of the object in x, y), `descend` (and below the object centre +
+`DESCEND_M`), `close` (and the fingers closed by more than `CLOSE_M`), `lift` (the object's centre
+`LIFT_M` above its resting height, the expert's own test). It says where a failing policy stops.
 """
 
 from __future__ import annotations
@@ -104,6 +110,28 @@ def batched_env_fns(env):
     return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(observe)), jax.jit(jax.vmap(env.step))
 
 
+REACH_M, DESCEND_M, CLOSE_M, LIFT_M = 0.015, 0.02, 0.005, 0.03  # grasp funnel thresholds (m)
+FUNNEL = ("reach", "descend", "close", "lift")
+
+
+@functools.cache
+def funnel_fn(env):
+    """jitted f(State[B]) -> bool[B, 4]: the grasp stages (`FUNNEL`) each env is in right now, for the
+    object of its current subtask (module docstring)."""
+
+    def one(s):
+        d = s.data
+        obj, _, _ = env.task.goal(env, d, s.info["task"], env.current_subtask(s.info))
+        p, ee = env.obj_pos(d)[obj], env.ee_pos(d)
+        reach = jnp.linalg.norm(ee[:2] - p[:2]) < REACH_M
+        descend = reach & (ee[2] < p[2] + DESCEND_M)
+        close = descend & (env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M)
+        lift = p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M
+        return jnp.stack([reach, descend, close, lift])
+
+    return jax.jit(jax.vmap(one))
+
+
 # Folded into the seed before evaluation keys are split off: a key stream of its own, disjoint from the
 # training episodes' (`generate._episode_keys` folds in the task name's crc32 instead).
 EVAL_STREAM = zlib.crc32(b"mjx_envs.evaluate:held-out") & 0x7FFFFFFF
@@ -123,8 +151,9 @@ def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
     return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
 
 
-def _final(env, state) -> dict[str, np.ndarray]:
+def _final(env, state, funnel: np.ndarray) -> dict[str, np.ndarray]:
     return {
+        "funnel": funnel,
         "success": np.asarray(state.metrics["success"]) > 0,
         "failed": np.asarray(state.info["failed"]),
         "sub": np.asarray(state.info["subtask_done"], np.float64),
@@ -162,6 +191,7 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "physics_failure_rate": float(failed.mean()),  # episodes whose physics blew up
         "subtask_completion": per_subtask,
         "subtask_completion_mean": float((sub * active).sum() / max(active.sum(), 1)),
+        "grasp_funnel": {name: float(cat["funnel"][:, i].mean()) for i, name in enumerate(FUNNEL)},
         "disturbed_rate": float(cat["disturbed"].mean()),
         "episode_length_mean": float(ok_len.mean()) if ok_len.size else None,
         "episode_length_median": float(np.median(ok_len)) if ok_len.size else None,
@@ -213,12 +243,14 @@ def evaluate_expert(
     for c in range(nchunks):
         t0 = time.time()
         state, es = reset(rngs[c * chunk : (c + 1) * chunk])
+        funnel = np.zeros((chunk, len(FUNNEL)), bool)
         for t in range(max_steps):
             if writer is not None and c == 0:
                 _, observe, _ = batched_env_fns(env)
                 ego, _, gt = jax.device_get(observe(state))
                 _record(env, writer, state, ego, gt, None, "expert")
             state, es = step(state, es)
+            funnel |= np.asarray(funnel_fn(env)(state))
             if t == 0:
                 jax.block_until_ready(state)
                 if c == 0:
@@ -229,7 +261,7 @@ def evaluate_expert(
                 bar.update(1)
         jax.block_until_ready(state)
         run_s += time.time() - t1
-        finals.append(_final(env, state))
+        finals.append(_final(env, state, funnel))
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -477,6 +509,7 @@ def evaluate_agent(
         key, sub = jax.random.split(key)
         agent.reset(instructions, sub)
         episodes = _EpisodeLog(env, tvars, chunk)
+        funnel = np.zeros((chunk, len(FUNNEL)), bool)
         local = {"render_s": 0.0, "physics_s": 0.0}
         ran = max_steps
         for t in range(max_steps):
@@ -506,6 +539,7 @@ def evaluate_agent(
             t2 = time.perf_counter()
             state = jax.block_until_ready(step(state, jnp.asarray(actions)))
             local["physics_s"] += time.perf_counter() - t2
+            funnel |= np.asarray(funnel_fn(env)(state))
             if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
                 compile_s = time.perf_counter() - t_chunk
                 bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
@@ -524,7 +558,7 @@ def evaluate_agent(
             timers[k] += local[k]
         for k in COUNTERS:
             counts[k].append(agent.counts[k])
-        finals.append(_final(env, state))
+        finals.append(_final(env, state, funnel))
         causes += [
             None if ok else attribute_failure(rec, reasoning=policy.ablation.reasoning)
             for ok, rec in zip(finals[-1]["success"], episodes.records)

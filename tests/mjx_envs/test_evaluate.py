@@ -20,17 +20,18 @@ from sketcher_jax.text import format_reasoning
 
 def test_expert_metrics_and_video(tmp_path):
     out, video = tmp_path / "m.json", tmp_path / "video"
-    args = ["--task", "place_a2b_left", "--num-envs", "3", "--chunk", "2", "--max-steps", "5"]
+    args = ["--task", "place_a2b_left", "--num-envs", "3", "--chunk", "2", "--max-steps", "60"]
     assert (
         evaluate.main([*args, "--out", str(out), "--video", str(video), "--video-envs", "1", "--no-progress"])
         == 0
     )
     m = json.loads(out.read_text())
     assert m["policy"] == "expert" and m["num_envs"] == 3 and len(m["episode_lengths"]) == 3
-    assert m["success_rate"] == 0.0 and m["subtask_completion"] == [0.0]  # 5 steps are too few to finish
+    assert m["success_rate"] == 1.0 and m["subtask_completion"] == [1.0]
+    assert m["grasp_funnel"] == dict.fromkeys(evaluate.FUNNEL, 1.0)  # the expert passes every stage
     assert sorted(p.name for p in video.iterdir()) == ["place_a2b_left_env0.mp4"]
     cap = cv2.VideoCapture(str(video / "place_a2b_left_env0.mp4"))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 60
     ok, img = cap.read()
     assert ok and img.shape[:2] == (224 + video_mod.CAPTION_H, 224)
 
@@ -195,6 +196,7 @@ def test_attribution_in_the_closed_loop():
         "gate_stuck",
     ]
     assert m["failures"] == dict(zip(CAUSES, [1, 1, 1, 1, 1]))
+    assert m["grasp_funnel"] == dict.fromkeys(evaluate.FUNNEL, 0.0)  # 2 steps from home reach nothing
     assert m["attribution"]["point_tolerance_px"] == pytest.approx(0.08 * S)
     assert 0 < m["parse_failure_rate"] <= 1
     script()
