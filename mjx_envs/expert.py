@@ -141,15 +141,16 @@ def act(env, state, es: ExpertState) -> tuple[jax.Array, ExpertState]:
     return action, new
 
 
-def noisy(action: jax.Array, prev_cmd: jax.Array, rng: jax.Array, step: jax.Array, sigma: float) -> jax.Array:
+def noisy(action: jax.Array, prev_cmd: jax.Array, rng: jax.Array, step: jax.Array, sigma) -> jax.Array:
     """The action to execute when demonstrating with injected noise (DART), for one env.
 
-    The commanded x, y, z get a smooth random offset (knots of N(0, sigma^2) m every `NOISE_HOLD`
-    steps, linearly interpolated; drawn from the episode key `rng` and the step), scaled by how fast the
-    expert moves its command (|action - prev_cmd| / VMAX, at most 1). So the offset vanishes where the
-    expert holds still or closes in on a waypoint, and its phase checks (which read the measured tool
-    centre point) still pass. The label to record stays the clean `action`: the visited states leave the
-    clean path and the labels lead back to it, which is what a cloned policy needs after its own errors.
+    The commanded x, y, z get a smooth random offset (knots of N(0, sigma^2) m every `NOISE_HOLD` steps,
+    linearly interpolated; drawn from the episode key `rng` and the step; `sigma` a float or a traced
+    f32[], 0 gives the action unchanged), scaled by how fast the expert moves its command
+    (|action - prev_cmd| / VMAX, at most 1). So the offset vanishes where the expert holds still or
+    closes in on a waypoint, and its phase checks (which read the measured tool centre point) still pass.
+    The label to record stays the clean `action`: the visited states leave the clean path and the labels
+    lead back to it, which is what a cloned policy needs after its own errors.
     """
     k = step // NOISE_HOLD
     frac = (step % NOISE_HOLD).astype(jnp.float32) / NOISE_HOLD

@@ -89,22 +89,21 @@ GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the 
 # -- compiled rollout ---------------------------------------------------------------------------------
 
 
-def rollout_fns(
-    task: str, image_size: int, disturb: float = 0.0, masks: bool = False, action_noise: float = 0.0
-):
+def rollout_fns(task: str, image_size: int, disturb: float = 0.0, masks: bool = False):
     """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
-    and (task, image size, disturbance probability, masks, action noise). With `masks`, every record
-    also holds "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation
-    sees; `sketcher_jax.data.agreement`). With `action_noise` > 0 (m) the executed action carries the
-    expert's injected noise (`expert.noisy`) while the record keeps the clean action.
+    and (task, image size, disturbance probability, masks). With `masks`, every record also holds
+    "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation sees;
+    `sketcher_jax.data.agreement`). `step(state, expert_state, action_noise=0.0)`: with noise > 0 (m)
+    the executed action carries the expert's injected noise (`expert.noisy`) while the record keeps the
+    clean action; the noise scale is traced, so clean and noisy rollouts share one compilation.
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
-    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks), float(action_noise))
+    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks))
 
 
 @functools.cache
-def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, action_noise: float):
+def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool):
     from mjx_envs.render import Renderer
 
     env = mjx_envs.make(task, image_width=image_size, image_height=image_size, disturb_prob=disturb)
@@ -118,7 +117,7 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         s = env.reset(rng)
         return s, expert.init(env, s)
 
-    def step_one(s, es):
+    def step_one(s, es, action_noise):
         """Record state t (images, proprio, GT) and the expert's action a_t, then step to t + 1."""
         images = renderer.render(s.data)
         gt = sketch_gt.gt_arrays(env, s)
@@ -126,11 +125,8 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
         prev_cmd = es.cmd
         action, es = expert.act(env, s, es)
-        executed = action
-        if action_noise > 0:
-            rng = jax.random.fold_in(s.info["rng"], NOISE_STREAM)
-            executed = expert.noisy(action, prev_cmd, rng, s.info["step"], action_noise)
-        nxt = env.step(s, executed)
+        rng = jax.random.fold_in(s.info["rng"], NOISE_STREAM)
+        nxt = env.step(s, expert.noisy(action, prev_cmd, rng, s.info["step"], action_noise))
         rec = {
             "base_rgb": images[scene.EGO_CAMERA]["rgb"],
             "wrist_rgb": images[scene.WRIST_CAMERA]["rgb"],
@@ -148,7 +144,12 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
             rec["masks"] = body[None] == obj_body[:, None, None]
         return nxt, es, rec
 
-    return env, renderer, jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+    record_and_step = jax.jit(jax.vmap(step_one, in_axes=(0, 0, None)))
+
+    def step(s, es, action_noise: float = 0.0):
+        return record_and_step(s, es, jnp.float32(action_noise))
+
+    return env, renderer, jax.jit(jax.vmap(reset_one)), step
 
 
 def _episode_keys(seed: int, task: str, start: int, count: int) -> jax.Array:
@@ -367,7 +368,7 @@ def iter_episodes(
     stats = stats if stats is not None else GenerationStats(task)
     stats.requested += num_episodes
     t_start = time.perf_counter()
-    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb), action_noise=float(action_noise))
+    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb))
     max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
     bar = None  # opened once the rollout step has compiled, so that its rate is the steady one
@@ -382,7 +383,7 @@ def iter_episodes(
             state, es = reset(keys)
             records = []
             for t in range(max_steps):
-                state, es, rec = step(state, es)
+                state, es, rec = step(state, es, action_noise)
                 records.append(rec)
                 if t == 0 and c0 == 0:
                     jax.block_until_ready(rec)
