@@ -15,8 +15,10 @@ import contextlib
 import logging
 import os
 import re
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 
 VERBOSITY_ENV = "SKETCHER_VERBOSITY"
 COMPILE_CACHE_ENV = "SKETCHER_COMPILE_CACHE"  # "0": off; a path: the cache directory
@@ -169,3 +171,27 @@ def run_absl(main: Callable[[list[str]], int | None], errors: tuple[type[BaseExc
         return guard(prog, lambda: main(args), errors)
 
     app.run(wrapped, flags_parser=parse)
+
+
+@contextlib.contextmanager
+def stop_on_signals(
+    stop: threading.Event, log: logging.Logger, action: str = "stopping after the current step"
+) -> Iterator[threading.Event]:
+    """SIGTERM / SIGINT set `stop` while the block runs (a long loop then ends cleanly at its next step
+    boundary: `train.main` saves a checkpoint, stage 0 exports its tower); `log` says so with `action`.
+    The previous handlers are put back afterwards. Signals can only be handled on the main thread;
+    elsewhere `stop` is still honoured when set by the caller."""
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, _frame):
+        log.warning("signal %d: %s", signum, action)
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)

@@ -14,14 +14,12 @@ sharded state, restored from the latest checkpoint (`make_state`), the jitted up
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -33,6 +31,7 @@ from ml_collections import config_flags
 
 from sketcher_jax import checkpoints, cli, sharding
 from sketcher_jax.checkpoints import ExportError
+from sketcher_jax.cli import stop_on_signals
 from sketcher_jax.data import DatasetError
 from sketcher_jax.data.pipeline import device_put
 from sketcher_jax.models import LossWeights, SketcherModel
@@ -152,30 +151,6 @@ def make_update(
         out_shardings=(state_sh, None),
         donate_argnums=0,
     )
-
-
-# -- stopping ------------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
-    """SIGTERM / SIGINT set `stop` (the loop then saves a checkpoint and returns at the next step
-    boundary) while the block runs; the previous handlers are put back afterwards. Signals can only be
-    handled on the main thread; elsewhere `stop` is still honoured when set by the caller."""
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-
-    def handler(signum, _frame):
-        log.warning("signal %d: saving a checkpoint and stopping", signum)
-        stop.set()
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield stop
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 # -- the loop ------------------------------------------------------------------------------------------------
@@ -314,7 +289,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
     metrics_log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=jax.process_index() == 0)
     rates = _Rates(data.micro_batch, train_flops_per_sample(mcfg, data.text_len), 1 + mcfg.action_horizon)
     try:
-        with stop_on_signals(stop or threading.Event()) as stop_event:
+        signals = stop_on_signals(stop or threading.Event(), log, "saving a checkpoint and stopping")
+        with signals as stop_event:
             return loop(
                 cfg,
                 state,

@@ -14,14 +14,18 @@ an object ("... the red block ..."), the frames from its keyframe until the obje
 (`frames` steps, at most the subtask's end) with the box centre as the target. The query is the object's
 two-word label ("red block"), from a vocabulary built from the data. The head is an attention pool over
 the tower's tokens with the label's embedding as its query, then an MLP to (x, y); loss L1 in pixels / S.
-The last `held_out` episodes are held out and their error printed next to the mean guess.
+The last `held_out` episodes are held out and their error printed next to the mean guess. SIGTERM /
+SIGINT end the updates early; the export is then written with the tower as it is (its log says where it
+stopped), so a time limit never throws the stage away.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import re
+import threading
 import time
 from pathlib import Path
 
@@ -34,6 +38,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from sketcher_jax import checkpoints, cli, sharding
+from sketcher_jax.cli import stop_on_signals
 from sketcher_jax.data import DatasetError, EpisodeReader
 from sketcher_jax.data.samples import resize
 from sketcher_jax.models import ModelConfig, siglip
@@ -128,10 +133,12 @@ def pretrain_vision(
     held_out: int = 50,
     seed: int = 0,
     mesh: jax.sharding.Mesh | None = None,
+    stop: threading.Event | None = None,
     log=print,
 ) -> tuple[dict, list[dict]]:
     """Trains `LocateHead` on `data` from `tower` (the `img` subtree of `model`'s params); returns (the
-    trained tower, the evaluation rows {step, train_px, held_out_px, seconds} logged every `steps // 10`)."""
+    trained tower, the evaluation rows {step, train_px, held_out_px, seconds} logged every `steps // 10`
+    and at the last update). Setting `stop` ends the updates after the current one."""
     cfg: ModelConfig = model.config
     S = cfg.vision.image_size
     if data.images.shape[1] != S:
@@ -175,10 +182,15 @@ def pretrain_vision(
         i = rng.choice(train_i, batch_size)
         x, q, y = (jax.device_put(a[i], shard) for a in (data.images, data.query, data.centre))
         params, opt_state, _ = step(params, opt_state, x, q, y)
-        if s % every == 0 or s == steps:
+        last = s == steps or (stop is not None and stop.is_set())
+        if s % every == 0 or last:
             r = {"step": s, "train_px": error(train_i[:512]), "held_out_px": error(test_i)}
             rows.append({**r, "seconds": time.perf_counter() - t0})
             log(f"  step {s}: train {r['train_px']:.2f} px, held-out {r['held_out_px']:.2f} px")
+        if last:
+            if s < steps:
+                log(f"  stopped by a signal after {s} of {steps} steps; exporting the tower as it is")
+            break
     return jax.device_get(params["img"]), rows
 
 
@@ -202,16 +214,19 @@ def main(argv) -> None:
     _, model = make_model(cfg)
     data = grounding_frames(F.data, model.config.vision.image_size, F.frames)
     params = jax.device_get(model.init(jax.random.key(cfg.seed)))  # what train.main starts from
-    params["img"], rows = pretrain_vision(
-        model,
-        data,
-        params["img"],
-        steps=F.steps,
-        batch_size=F.batch,
-        lr=F.lr,
-        held_out=F.held_out,
-        seed=cfg.seed,
-    )
+    signals = stop_on_signals(threading.Event(), logging.getLogger("train"), "exporting the tower as it is")
+    with signals as stop:
+        params["img"], rows = pretrain_vision(
+            model,
+            data,
+            params["img"],
+            steps=F.steps,
+            batch_size=F.batch,
+            lr=F.lr,
+            held_out=F.held_out,
+            seed=cfg.seed,
+            stop=stop,
+        )
     extra = {"pretrain_vision": {"data": str(F.data), "labels": list(data.labels), "log": rows}}
     out = checkpoints.save_export(F.out, params, model.config, extra=extra, overwrite=True)
     print(json.dumps({"export": str(out), **rows[-1]}))

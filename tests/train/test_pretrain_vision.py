@@ -4,6 +4,7 @@ the named object, and an export that `train.main` starts from."""
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -60,6 +61,20 @@ def test_tower_learns_to_point_and_keeps_the_model_tree(dataset, model):
     mean_guess = np.abs(f.centre[train_i] - f.centre[train_i].mean(0)).mean()
     assert rows[-1]["train_px"] < 0.5 * mean_guess, (rows, mean_guess)
     assert [r["step"] for r in rows] == list(range(15, 151, 15))
+
+
+def test_a_stop_ends_the_updates_with_a_last_row(dataset, model):
+    """A signal (here the event it sets) ends stage 0 after the current update, with the row of that step
+    logged, so the CLI exports the tower as it is instead of losing it to a time limit."""
+    f = grounding_frames(dataset, model.config.vision.image_size, frames=3)
+    init = jax.device_get(model.init(jax.random.key(0))["img"])
+    stop, lines = threading.Event(), []
+    stop.set()
+    _, rows = pretrain_vision(
+        model, f, init, steps=1000, batch_size=8, held_out=1, stop=stop, log=lines.append
+    )
+    assert [r["step"] for r in rows] == [1]
+    assert "stopped by a signal after 1 of 1000 steps" in lines[-1]
 
 
 def _cli(*args):
