@@ -64,6 +64,8 @@ if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to lo
     --config configs/stage$( (( S1_STEPS > 0 )) && echo 1 || echo 3 ).py:$VARIANT --data $R/data/train \
     --out $R/pretrain --steps $PT_STEPS --batch ${PT_BATCH:-128} --held_out ${PT_HELD_OUT:-64} > $O/pretrain_vision.txt 2>&1
   [ -d $R/pretrain ] && INIT=(--config.init_from=$R/pretrain)
+  el "stage 0: $( { grep -o 'mean guess.*' $O/pretrain_vision.txt; grep 'step [0-9]*:\|stopped' $O/pretrain_vision.txt |
+    tail -2; } | tr -s '\n ' '  ')"
 fi
 PT_INIT=("${INIT[@]}")
 if (( S1_STEPS > 0 )); then
@@ -89,7 +91,7 @@ train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
 wait
 
-el "eval: $ENVS held-out envs per task and row"
+el "eval: $ENVS held-out envs per task and row ($(left $END) s left; 5 rows compiling side by side need about 110)"
 ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
     --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${@:4}" > $O/eval_$1_$3.log 2>&1

@@ -13,7 +13,8 @@ Targets come from the dataset's annotations: for each subtask whose sketch has a
 an object ("... the red block ..."), the frames from its keyframe until the object can have moved
 (`frames` steps, at most the subtask's end) with the box centre as the target. The query is the object's
 two-word label ("red block"), from a vocabulary built from the data. The head is an attention pool over
-the tower's tokens with the label's embedding as its query, then an MLP to (x, y); loss L1 in pixels / S.
+the tower's tokens with the label's embedding as its query, then an MLP to (x, y); loss L1 in pixels / S
+plus `PATCH_CE` x the cross-entropy of the pool's attention against the patch that holds the centre.
 The last `held_out` episodes are held out and their error printed next to the mean guess. SIGTERM /
 SIGINT end the updates early; the export is then written with the tower as it is (its log says where it
 stopped), so a time limit never throws the stage away.
@@ -46,6 +47,11 @@ from sketcher_jax.sketch import SketchError, parse
 from train.model import make_model
 
 _LABEL = re.compile(r"\bthe (\w+ \w+)")
+# Weight of the patch cross-entropy beside the L1 regression. Without it the pool starts uniform, the
+# regression can only learn the mean guess, and the tower sits there for 1,000 updates or more (a `small`
+# run on the GPU never left it in 2,250; benchmarks/RESULTS.md, GPU call 4): the per-patch target gives
+# the attention, and so the tower's tokens, a direct gradient towards the named object from the start.
+PATCH_CE = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,15 +108,17 @@ def grounding_frames(data: str | Path, image_size: int, frames: int = 10) -> Gro
 
 
 class LocateHead(nn.Module):
-    """The model's vision tower (`img`, same parameter tree) + a label-query attention pool -> (x, y) / S."""
+    """The model's vision tower (`img`, same parameter tree) + a label-query attention pool -> (x, y) / S,
+    and the pool's logits over the patches (supervised with the patch that holds the centre, `PATCH_CE`)."""
 
     config: ModelConfig
     num_labels: int
     width: int = 128
 
     @nn.compact
-    def __call__(self, images: jax.Array, query: jax.Array) -> jax.Array:
-        """images u8[B, S, S, 3], query i32[B] -> f32[B, 2] (the centre in units of the image size)."""
+    def __call__(self, images: jax.Array, query: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """images u8[B, S, S, 3], query i32[B] -> (f32[B, 2] the centre in units of the image size,
+        f32[B, P] the attention logits over the patches, row-major)."""
         c = self.config
         x = images.astype(jnp.float32)[:, None] / 127.5 - 1.0  # [B, 1, S, S, 3] in [-1, 1], as the model
         tokens = siglip.VisionEncoder(
@@ -119,7 +127,14 @@ class LocateHead(nn.Module):
         q = nn.Embed(self.num_labels, self.width)(query)  # [B, w]
         logits = jnp.einsum("bpw,bw->bp", nn.Dense(self.width)(tokens), q) / np.sqrt(self.width)
         pooled = jnp.einsum("bp,bpw->bw", jax.nn.softmax(logits), nn.Dense(self.width)(tokens))
-        return nn.Dense(2)(nn.gelu(nn.Dense(self.width)(pooled)))
+        return nn.Dense(2)(nn.gelu(nn.Dense(self.width)(pooled))), logits
+
+
+def patch_index(centre: jax.Array, image_size: int, patch: int) -> jax.Array:
+    """i32[B]: the row-major index of the patch that holds each centre f32[B, 2] (x, y px)."""
+    g = image_size // patch
+    col, row = (jnp.clip(centre[:, i] // patch, 0, g - 1).astype(jnp.int32) for i in (0, 1))
+    return row * g + col
 
 
 def pretrain_vision(
@@ -156,8 +171,12 @@ def pretrain_vision(
     tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, max(1, min(200, steps // 10)), steps), 1e-4)
     opt_state = jax.jit(tx.init, out_shardings=rep)(params)
 
+    patch = cfg.vision.patch_size
+
     def loss_fn(p, x, q, y):
-        return jnp.mean(jnp.abs(head.apply({"params": p}, x, q) - y / S))
+        xy, logits = head.apply({"params": p}, x, q)
+        ce = optax.softmax_cross_entropy_with_integer_labels(logits, patch_index(y, S, patch))
+        return jnp.mean(jnp.abs(xy - y / S)) + PATCH_CE * jnp.mean(ce)
 
     @jax.jit
     def step(p, o, x, q, y):
@@ -165,7 +184,7 @@ def pretrain_vision(
         updates, o = tx.update(g, o, p)
         return optax.apply_updates(p, updates), o, loss
 
-    predict = jax.jit(lambda p, x, q: head.apply({"params": p}, x, q) * S)
+    predict = jax.jit(lambda p, x, q: head.apply({"params": p}, x, q)[0] * S)
 
     def error(idx: np.ndarray) -> float:
         out = [np.asarray(predict(params, data.images[j], data.query[j])) for j in np.array_split(idx, 8)]

@@ -16,7 +16,7 @@ from sketcher_jax import checkpoints
 from sketcher_jax.data import write_dataset
 from tests.data import _synthetic as synthetic
 from train.model import make_model
-from train.pretrain_vision import grounding_frames, pretrain_vision
+from train.pretrain_vision import grounding_frames, patch_index, pretrain_vision
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -61,6 +61,11 @@ def test_tower_learns_to_point_and_keeps_the_model_tree(dataset, model):
     mean_guess = np.abs(f.centre[train_i] - f.centre[train_i].mean(0)).mean()
     assert rows[-1]["train_px"] < 0.5 * mean_guess, (rows, mean_guess)
     assert [r["step"] for r in rows] == list(range(15, 151, 15))
+
+
+def test_patch_index_is_row_major_like_the_tower_tokens():
+    centre = np.array([[0.0, 0.0], [15.9, 0.0], [16.0, 0.0], [0.0, 16.0], [63.9, 63.9], [70.0, -3.0]])
+    np.testing.assert_array_equal(patch_index(centre, 64, 16), [0, 0, 1, 4, 15, 3])  # clipped to the grid
 
 
 def test_a_stop_ends_the_updates_with_a_last_row(dataset, model):
