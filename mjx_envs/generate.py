@@ -82,7 +82,7 @@ log = logging.getLogger(__name__)
 
 SETTLE_STEPS = 4  # frames kept after the first successful state (the gripper opening / retreating)
 NOISE_STREAM = 0x0D0A  # folded into the episode key for the injected action noise (disturbances use 1)
-MAX_ACTION_NOISE = 0.05  # m: beyond it the expert's grasps mostly fail
+MAX_ACTION_NOISE = 0.05  # m: the largest scale accepted (0.03 keeps 793 of 800 episodes; RESULTS.md)
 GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the episodes change
 
 
