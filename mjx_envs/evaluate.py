@@ -288,7 +288,7 @@ def _record(env, writer: VideoWriter, state, ego, gt, agent, status: str) -> Non
     for i in writer.frames:
         if agent is not None:
             m = agent.memory[i]
-            idle = "(no subtask yet)" if agent.policy.ablation.reasoning else "(action-only: no reasoning)"
+            idle = "(no subtask yet)" if agent.policy.ablation.reasoning else f"(action only) {m.instruction}"
             sketch, caption, mode = m.sketch, m.subtask or idle, f"{status} | {m.mode}"
         else:
             k = min(int(sub[i]), env.task.num_subtasks - 1)
