@@ -39,7 +39,6 @@ import functools
 import json
 import logging
 import math
-import sys
 import time
 import zlib
 from collections.abc import Mapping, Sequence
@@ -116,8 +115,9 @@ FUNNEL = ("reach", "descend", "close", "lift")
 
 @functools.cache
 def funnel_fn(env):
-    """jitted f(State[B]) -> bool[B, 4]: the grasp stages (`FUNNEL`) each env is in right now, for the
-    object of its current subtask (module docstring)."""
+    """jitted f(seen bool[B, 4], State[B]) -> seen | the grasp stages (`FUNNEL`) each env is in now, for
+    the object of its current subtask (module docstring). It stays on the device: the loops read it once
+    per chunk, so it adds no host sync to a control step."""
 
     def one(s):
         d = s.data
@@ -129,7 +129,7 @@ def funnel_fn(env):
         lift = p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M
         return jnp.stack([reach, descend, close, lift])
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(lambda seen, s: seen | jax.vmap(one)(s))
 
 
 # Folded into the seed before evaluation keys are split off: a key stream of its own, disjoint from the
@@ -151,9 +151,9 @@ def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
     return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
 
 
-def _final(env, state, funnel: np.ndarray) -> dict[str, np.ndarray]:
+def _final(env, state, funnel: jax.Array) -> dict[str, np.ndarray]:
     return {
-        "funnel": funnel,
+        "funnel": np.asarray(funnel),
         "success": np.asarray(state.metrics["success"]) > 0,
         "failed": np.asarray(state.info["failed"]),
         "sub": np.asarray(state.info["subtask_done"], np.float64),
@@ -202,16 +202,6 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
     }
 
 
-def _bar(progress: bool, total: int, desc: str):
-    """A tqdm bar over control steps, opened once the first step has compiled (its rate and ETA are the
-    steady ones); None without `progress`."""
-    if not progress:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="step", file=sys.stderr)
-
-
 # -- the scripted expert --------------------------------------------------------------------------------
 
 
@@ -243,19 +233,19 @@ def evaluate_expert(
     for c in range(nchunks):
         t0 = time.time()
         state, es = reset(rngs[c * chunk : (c + 1) * chunk])
-        funnel = np.zeros((chunk, len(FUNNEL)), bool)
+        funnel = jnp.zeros((chunk, len(FUNNEL)), bool)
         for t in range(max_steps):
             if writer is not None and c == 0:
                 _, observe, _ = batched_env_fns(env)
                 ego, _, gt = jax.device_get(observe(state))
                 _record(env, writer, state, ego, gt, None, "expert")
             state, es = step(state, es)
-            funnel |= np.asarray(funnel_fn(env)(state))
+            funnel = funnel_fn(env)(funnel, state)
             if t == 0:
                 jax.block_until_ready(state)
                 if c == 0:
                     compile_s = time.time() - t0
-                    bar = _bar(progress, nchunks * max_steps, env.task.name)
+                    bar = cli.progress_bar(nchunks * max_steps, env.task.name, "step", progress)
                 t1 = time.time()
             if bar is not None:
                 bar.update(1)
@@ -509,7 +499,7 @@ def evaluate_agent(
         key, sub = jax.random.split(key)
         agent.reset(instructions, sub)
         episodes = _EpisodeLog(env, tvars, chunk)
-        funnel = np.zeros((chunk, len(FUNNEL)), bool)
+        funnel = jnp.zeros((chunk, len(FUNNEL)), bool)
         local = {"render_s": 0.0, "physics_s": 0.0}
         ran = max_steps
         for t in range(max_steps):
@@ -539,10 +529,10 @@ def evaluate_agent(
             t2 = time.perf_counter()
             state = jax.block_until_ready(step(state, jnp.asarray(actions)))
             local["physics_s"] += time.perf_counter() - t2
-            funnel |= np.asarray(funnel_fn(env)(state))
+            funnel = funnel_fn(env)(funnel, state)
             if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
                 compile_s = time.perf_counter() - t_chunk
-                bar = _bar(progress, nchunks * max_steps, f"{env.task.name} agent")
+                bar = cli.progress_bar(nchunks * max_steps, f"{env.task.name} agent", "step", progress)
                 base = {**agent.timers, **local}
                 for k in local:
                     local[k] = 0.0

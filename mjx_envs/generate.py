@@ -45,7 +45,6 @@ import json
 import logging
 import os
 import re
-import sys
 import time
 import zlib
 from collections.abc import Iterator, Sequence
@@ -388,12 +387,7 @@ def iter_episodes(
                 if t == 0 and c0 == 0:
                     jax.block_until_ready(rec)
                     stats.compile_s = stats.compile_s or time.perf_counter() - t0
-                    if progress:
-                        from tqdm import tqdm
-
-                        bar = tqdm(
-                            total=num_episodes, desc=f"{task} @{image_size}px", unit="ep", file=sys.stderr
-                        )
+                    bar = cli.progress_bar(num_episodes, f"{task} @{image_size}px", "ep", progress)
                 succ, failed = np.asarray(state.info["success_step"]), np.asarray(state.info["failed"])
                 if np.all(failed | ((succ >= 0) & (t >= succ + SETTLE_STEPS))):
                     break

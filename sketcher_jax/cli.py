@@ -195,3 +195,13 @@ def stop_on_signals(
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, **kwargs):
+    """The tqdm bar every long phase shows on stderr (None when not `enabled`). Callers open it after
+    their first, compiling step, so its rate and ETA are the steady ones."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, **kwargs)

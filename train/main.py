@@ -198,8 +198,6 @@ def loop(
     """Micro-steps from the state's step to `total_micro`: log every `log_every`, evaluate every
     `eval_every`, checkpoint every `checkpoint_every` and at the end or on `stop`; returns the last
     logged metrics."""
-    from tqdm import tqdm
-
     accum, rng = cfg.grad_accumulation, jax.random.key(cfg.seed + 1)
     start = int(state.step)
     last: dict = {}
@@ -213,7 +211,7 @@ def loop(
                 jax.block_until_ready(m)
                 if done % cfg.log_every and done != total_micro:
                     rates.reset()  # rates from the next log on are steady-state (compile excluded)
-                bar = tqdm(total=total_micro, initial=done, desc="train", unit="step", dynamic_ncols=True)
+                bar = cli.progress_bar(total_micro, "train", "step", initial=done, dynamic_ncols=True)
             else:
                 bar.update(1)
             if done % cfg.log_every == 0 or done == total_micro:

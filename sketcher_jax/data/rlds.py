@@ -520,11 +520,7 @@ def convert(
     reader = RLDSReader(src, mapping=mapping, split=split)
 
     def stream():
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=max_episodes, desc="convert", unit="ep")
+        bar = cli.progress_bar(max_episodes, "convert", "ep", progress)
         for i, ep in enumerate(reader):
             if max_episodes is not None and i >= max_episodes:
                 break
