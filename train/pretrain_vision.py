@@ -12,12 +12,18 @@ the trained tower and every other group exactly `train.main`'s fresh init, for `
 Targets come from the dataset's annotations: for each subtask whose sketch has a box and whose text names
 an object ("... the red block ..."), the frames from its keyframe until the object can have moved
 (`frames` steps, at most the subtask's end) with the box centre as the target. The query is the object's
-two-word label ("red block"), from a vocabulary built from the data. The head is an attention pool over
-the tower's tokens with the label's embedding as its query, then an MLP to (x, y); loss L1 in pixels / S
-plus `PATCH_CE` x the cross-entropy of the pool's attention against the patch that holds the centre.
-The last `held_out` episodes are held out and their error printed next to the mean guess. SIGTERM /
-SIGINT end the updates early; the export is then written with the tower as it is (its log says where it
-stopped), so a time limit never throws the stage away.
+two-word label ("red block"), from a vocabulary built from the data. With `sketch=True` the same frames
+are also drawn with the subtask's sketch exactly as stage 3 draws the model's sketch image, and asked for
+the named object again (the drawn lines must not hide it) and for the sketch's own primitives: the box
+("sketch box") and the goal star ("sketch goal"), with no colour word. A frozen tower that has never seen
+a drawn sketch cannot show the action expert where it points (the sketch swap moved the chunk by 2-6 mm
+in GPU call 3, benchmarks/RESULTS.md); this gives the sketch image an image pathway of its own.
+
+The head is an attention pool over the tower's tokens with the label's embedding as its query, then an
+MLP to (x, y); loss L1 in pixels / S plus `PATCH_CE` x the cross-entropy of the pool's attention against
+the patch that holds the centre. The last `held_out` episodes are held out and their error printed next
+to the mean guess. SIGTERM / SIGINT end the updates early; the export is then written with the tower as
+it is (its log says where it stopped), so a time limit never throws the stage away.
 """
 
 from __future__ import annotations
@@ -41,12 +47,13 @@ from ml_collections import config_flags
 from sketcher_jax import checkpoints, cli, sharding
 from sketcher_jax.cli import stop_on_signals
 from sketcher_jax.data import DatasetError, EpisodeReader
-from sketcher_jax.data.samples import resize
+from sketcher_jax.data.samples import rescale, resize
 from sketcher_jax.models import ModelConfig, siglip
-from sketcher_jax.sketch import SketchError, parse
+from sketcher_jax.sketch import SketchArrays, SketchError, SketchSpec, parse, render, to_arrays
 from train.model import make_model
 
 _LABEL = re.compile(r"\bthe (\w+ \w+)")
+SKETCH_SPEC = SketchSpec()  # room for every primitive an annotated subtask draws
 # Weight of the patch cross-entropy beside the L1 regression. Without it the pool starts uniform, the
 # regression can only learn the mean guess, and the tower sits there for 1,000 updates or more (a `small`
 # run on the GPU never left it in 2,250; benchmarks/RESULTS.md, GPU call 4): the per-patch target gives
@@ -54,26 +61,49 @@ _LABEL = re.compile(r"\bthe (\w+ \w+)")
 PATCH_CE = 0.1
 
 
+SKETCH_BOX, SKETCH_GOAL = "sketch box", "sketch goal"  # queries for the drawn sketch's primitives
+
+
 @dataclasses.dataclass(frozen=True)
 class GroundingFrames:
-    """images u8[N, S, S, 3], query i32[N] (index into `labels`), centre f32[N, 2] px, episode i32[N]."""
+    """images u8[M, S, S, 3] (plain and sketch-drawn frames); per target row: image i32[N] (index into
+    `images`), query i32[N] (index into `labels`), centre f32[N, 2] px, episode i32[N], drawn bool[N]
+    (the image has the sketch on it)."""
 
     images: np.ndarray
+    image: np.ndarray
     query: np.ndarray
     centre: np.ndarray
     episode: np.ndarray
+    drawn: np.ndarray
     labels: tuple[str, ...]
 
     def split(self, held_out: int) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of (training, held-out) frames: the last `held_out` episodes are held out."""
+        """Indices of (training, held-out) rows: the last `held_out` episodes are held out."""
         cut = int(self.episode.max()) + 1 - held_out
         return np.flatnonzero(self.episode < cut), np.flatnonzero(self.episode >= cut)
 
+    def kind(self, idx: np.ndarray, kind: str) -> np.ndarray:
+        """The rows of `idx` of one kind: "object" (a named object on a plain frame, the number stage 0
+        has always reported) or "sketch" (a drawn primitive's query)."""
+        ids = [self.labels.index(x) for x in (SKETCH_BOX, SKETCH_GOAL) if x in self.labels]
+        primitive = np.isin(self.query[idx], ids)
+        return idx[primitive] if kind == "sketch" else idx[~primitive & ~self.drawn[idx]]
 
-def grounding_frames(data: str | Path, image_size: int, frames: int = 10) -> GroundingFrames:
+
+@jax.jit
+def _draw(frames: jax.Array, arrays: SketchArrays) -> jax.Array:
+    """u8[F, S, S, 3] with one sketch drawn on every frame, as `model_inputs.model_batch` draws it."""
+    return render(frames, arrays)
+
+
+def grounding_frames(
+    data: str | Path, image_size: int, frames: int = 10, sketch: bool = True
+) -> GroundingFrames:
     """The located-object frames of an annotated episode dataset (see the module docstring)."""
     reader = EpisodeReader(data)
-    rows: list[tuple[np.ndarray, str, tuple[float, float], int]] = []
+    images: list[np.ndarray] = []
+    rows: list[tuple[int, str, tuple[float, float], int, bool]] = []
     for e in range(len(reader)):
         ep = reader[e]
         if ep.annotation is None:
@@ -82,16 +112,30 @@ def grounding_frames(data: str | Path, image_size: int, frames: int = 10) -> Gro
         for sub in ep.annotation.subtasks:
             match = _LABEL.search(sub.text)
             try:
-                boxes = parse(sub.sketch).boxes
+                sk = rescale(parse(sub.sketch), image_size / W, image_size / H)
             except SketchError:
                 continue
-            if match is None or not boxes:
+            if match is None or not sk.boxes:
                 continue
-            x1, y1, x2, y2 = boxes[0]
-            centre = ((x1 + x2) / 2 * image_size / W, (y1 + y2) / 2 * image_size / H)
+            x1, y1, x2, y2 = sk.boxes[0]
+            centre = ((x1 + x2) / 2, (y1 + y2) / 2)
             k = sub.keyframe_step
-            for t in range(k, min(k + frames, sub.end)):  # the object rests until the grasp
-                rows.append((resize(ep.base_rgb[t], image_size), match.group(1), centre, e))
+            plain = np.stack([resize(ep.base_rgb[t], image_size) for t in range(k, min(k + frames, sub.end))])
+            for img in plain:  # the object rests until the grasp
+                rows.append((len(images), match.group(1), centre, e, False))
+                images.append(img)
+            if not sketch:
+                continue
+            try:
+                arrays = to_arrays(sk, SKETCH_SPEC, width=image_size, height=image_size)
+            except SketchError:
+                continue
+            pad = np.concatenate([plain, np.repeat(plain[-1:], frames - len(plain), 0)])  # one jit shape
+            for img in np.asarray(_draw(pad, arrays))[: len(plain)]:
+                i = len(images)
+                rows += [(i, match.group(1), centre, e, True), (i, SKETCH_BOX, centre, e, True)]
+                rows += [(i, SKETCH_GOAL, tuple(sk.star_points[0]), e, True)] if sk.star_points else []
+                images.append(img)
     if not rows:
         raise ValueError(
             f"{data}: no subtask both names an object ('the <colour> <object>') and has a sketch box; "
@@ -99,10 +143,12 @@ def grounding_frames(data: str | Path, image_size: int, frames: int = 10) -> Gro
         )
     labels = tuple(sorted({r[1] for r in rows}))
     return GroundingFrames(
-        images=np.stack([r[0] for r in rows]),
+        images=np.stack(images),
+        image=np.asarray([r[0] for r in rows], np.int32),
         query=np.asarray([labels.index(r[1]) for r in rows], np.int32),
         centre=np.asarray([r[2] for r in rows], np.float32),
         episode=np.asarray([r[3] for r in rows], np.int32),
+        drawn=np.asarray([r[4] for r in rows], bool),
         labels=labels,
     )
 
@@ -152,8 +198,9 @@ def pretrain_vision(
     log=print,
 ) -> tuple[dict, list[dict]]:
     """Trains `LocateHead` on `data` from `tower` (the `img` subtree of `model`'s params); returns (the
-    trained tower, the evaluation rows {step, train_px, held_out_px, seconds} logged every `steps // 10`
-    and at the last update). Setting `stop` ends the updates after the current one."""
+    trained tower, the evaluation rows {step, train_px, held_out_px, sketch_held_out_px, seconds} logged
+    every `steps // 10` and at the last update; `*_px` = named objects on plain frames, `sketch_*` = the
+    drawn primitives, NaN without them). Setting `stop` ends the updates after the current one."""
     cfg: ModelConfig = model.config
     S = cfg.vision.image_size
     if data.images.shape[1] != S:
@@ -187,25 +234,39 @@ def pretrain_vision(
     predict = jax.jit(lambda p, x, q: head.apply({"params": p}, x, q)[0] * S)
 
     def error(idx: np.ndarray) -> float:
-        out = [np.asarray(predict(params, data.images[j], data.query[j])) for j in np.array_split(idx, 8)]
-        return float(np.abs(np.concatenate(out) - data.centre[idx]).mean()) if len(idx) else float("nan")
+        if not len(idx):
+            return float("nan")
+        out = [predict(params, data.images[data.image[j]], data.query[j]) for j in np.array_split(idx, 8)]
+        return float(np.abs(np.concatenate([np.asarray(o) for o in out]) - data.centre[idx]).mean())
 
-    mean = data.centre[train_i].mean(0)
+    obj_train, obj_test, sketch_test = (
+        data.kind(train_i, "object"),
+        data.kind(test_i, "object"),
+        data.kind(test_i, "sketch"),
+    )
+    mean = data.centre[obj_train].mean(0)
     log(
-        f"vision pre-training: {len(train_i)} training / {len(test_i)} held-out frames at {S} px, "
-        f"labels {list(data.labels)}; mean guess {np.abs(data.centre[test_i] - mean).mean():.2f} px"
+        f"vision pre-training: {len(train_i)} training / {len(test_i)} held-out targets on "
+        f"{len(data.images)} frames at {S} px, labels {list(data.labels)}; "
+        f"mean guess {np.abs(data.centre[obj_test] - mean).mean():.2f} px"
     )
     rng, rows, t0 = np.random.default_rng(seed), [], time.perf_counter()
     every = max(1, steps // 10)
     for s in range(1, steps + 1):
         i = rng.choice(train_i, batch_size)
-        x, q, y = (jax.device_put(a[i], shard) for a in (data.images, data.query, data.centre))
+        x, q, y = (
+            jax.device_put(a, shard) for a in (data.images[data.image[i]], data.query[i], data.centre[i])
+        )
         params, opt_state, _ = step(params, opt_state, x, q, y)
         last = s == steps or (stop is not None and stop.is_set())
         if s % every == 0 or last:
-            r = {"step": s, "train_px": error(train_i[:512]), "held_out_px": error(test_i)}
+            r = {"step": s, "train_px": error(obj_train[:512]), "held_out_px": error(obj_test)}
+            r["sketch_held_out_px"] = error(sketch_test)
             rows.append({**r, "seconds": time.perf_counter() - t0})
-            log(f"  step {s}: train {r['train_px']:.2f} px, held-out {r['held_out_px']:.2f} px")
+            log(
+                f"  step {s}: train {r['train_px']:.2f} px, held-out {r['held_out_px']:.2f} px"
+                + (f", sketch held-out {r['sketch_held_out_px']:.2f} px" if len(sketch_test) else "")
+            )
         if last:
             if s < steps:
                 log(f"  stopped by a signal after {s} of {steps} steps; exporting the tower as it is")
@@ -223,6 +284,7 @@ def _define_flags() -> None:
     flags.DEFINE_float("lr", 1e-3, "peak learning rate (warmup + cosine)")
     flags.DEFINE_integer("held_out", 50, "last episodes kept for evaluation")
     flags.DEFINE_integer("frames", 10, "frames per subtask, from its keyframe")
+    flags.DEFINE_bool("sketch", True, "also locate the drawn sketch's box and goal on sketch-drawn frames")
     flags.mark_flags_as_required(["config", "data", "out"])
 
 
@@ -231,7 +293,7 @@ def main(argv) -> None:
     F = flags.FLAGS
     cfg = F.config
     _, model = make_model(cfg)
-    data = grounding_frames(F.data, model.config.vision.image_size, F.frames)
+    data = grounding_frames(F.data, model.config.vision.image_size, F.frames, sketch=F.sketch)
     params = jax.device_get(model.init(jax.random.key(cfg.seed)))  # what train.main starts from
     signals = stop_on_signals(threading.Event(), logging.getLogger("train"), "exporting the tower as it is")
     with signals as stop:

@@ -16,7 +16,7 @@ from sketcher_jax import checkpoints
 from sketcher_jax.data import write_dataset
 from tests.data import _synthetic as synthetic
 from train.model import make_model
-from train.pretrain_vision import grounding_frames, patch_index, pretrain_vision
+from train.pretrain_vision import SKETCH_BOX, SKETCH_GOAL, grounding_frames, patch_index, pretrain_vision
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -35,7 +35,7 @@ def model():
 
 def test_frames_are_the_named_objects_box_centres(dataset, model):
     S = model.config.vision.image_size
-    f = grounding_frames(dataset, S, frames=3)
+    f = grounding_frames(dataset, S, frames=3, sketch=False)
     assert f.labels == ("blue bowl", "red cube")  # "move the red cube", "move the blue bowl"
     assert f.images.shape == (4 * 2 * 3, S, S, 3) and f.images.dtype == np.uint8
     scale = S / synthetic.SIZE
@@ -47,20 +47,56 @@ def test_frames_are_the_named_objects_box_centres(dataset, model):
     assert set(f.episode[test_i]) == {3} and set(f.episode[train_i]) == {0, 1, 2}
 
 
+def test_sketch_drawn_frames_ask_for_the_object_and_the_sketchs_box_and_goal(dataset, model):
+    """Each plain frame gets a twin with the subtask's sketch drawn in the model's sketch-image style (red,
+    2 px) and three targets on it: the named object, the box (same centre, no colour word) and the star."""
+    S = model.config.vision.image_size
+    f = grounding_frames(dataset, S, frames=3)
+    assert f.labels == ("blue bowl", "red cube", SKETCH_BOX, SKETCH_GOAL)
+    assert f.images.shape == (2 * 24, S, S, 3) and len(f.query) == 24 + 3 * 24
+    assert f.drawn.sum() == 3 * 24 and set(f.image[f.drawn]) == set(range(len(f.images))) - set(
+        f.image[~f.drawn]
+    )
+    scale = S / synthetic.SIZE
+    for k in range(2):  # subtask k of every episode: its sketch box / star in the model's pixel frame
+        sk = synthetic.gt_sketch(k)
+        x1, y1, x2, y2 = sk.boxes[0]
+        obj = f.query == f.labels.index(("red cube", "blue bowl")[k])
+        box = (f.query == f.labels.index(SKETCH_BOX)) & np.isin(f.image, f.image[obj & f.drawn])
+        goal = (f.query == f.labels.index(SKETCH_GOAL)) & np.isin(f.image, f.image[obj & f.drawn])
+        np.testing.assert_allclose(f.centre[box], [[(x1 + x2) / 2 * scale, (y1 + y2) / 2 * scale]] * 12)
+        np.testing.assert_allclose(f.centre[goal], [[v * scale for v in sk.star_points[0]]] * 12, atol=0.05)
+    for row in np.flatnonzero(f.drawn & (f.query == f.labels.index(SKETCH_BOX))):
+        drawn, twin = f.images[f.image[row]], f.images[f.image[row] - 3]  # a subtask's 3 plain frames first
+        changed = (drawn != twin).any(-1)
+        assert changed.any() and (drawn[changed] == [255, 0, 0]).all(-1).any()  # covered pixels: pure red
+    train_i, test_i = f.split(held_out=1)
+    assert set(f.kind(test_i, "sketch")) | set(f.kind(test_i, "object")) < set(test_i)  # drawn object rows
+    assert not f.drawn[f.kind(train_i, "object")].any()
+    assert set(f.query[f.kind(train_i, "sketch")]) == {
+        f.labels.index(SKETCH_BOX),
+        f.labels.index(SKETCH_GOAL),
+    }
+
+
 def test_tower_learns_to_point_and_keeps_the_model_tree(dataset, model):
     f = grounding_frames(dataset, model.config.vision.image_size, frames=3)
     init = jax.device_get(model.init(jax.random.key(0))["img"])
     tower, rows = pretrain_vision(
-        model, f, init, steps=150, batch_size=8, lr=3e-3, held_out=1, log=lambda _: 0
+        model, f, init, steps=300, batch_size=8, lr=3e-3, held_out=1, log=lambda _: 0
     )
     assert jax.tree.structure(tower) == jax.tree.structure(init)
     for a, b in zip(jax.tree.leaves(tower), jax.tree.leaves(init), strict=True):
         assert a.shape == b.shape and a.dtype == b.dtype
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(tower), jax.tree.leaves(init)))
-    train_i, _ = f.split(held_out=1)
-    mean_guess = np.abs(f.centre[train_i] - f.centre[train_i].mean(0)).mean()
-    assert rows[-1]["train_px"] < 0.5 * mean_guess, (rows, mean_guess)
-    assert [r["step"] for r in rows] == list(range(15, 151, 15))
+    train_i, test_i = f.split(held_out=1)
+    for key, rows_of in (
+        ("train_px", f.kind(train_i, "object")),
+        ("sketch_held_out_px", f.kind(test_i, "sketch")),
+    ):
+        mean_guess = np.abs(f.centre[rows_of] - f.centre[rows_of].mean(0)).mean()
+        assert rows[-1][key] < 0.5 * mean_guess, (key, rows, mean_guess)
+    assert [r["step"] for r in rows] == list(range(30, 301, 30))
 
 
 def test_patch_index_is_row_major_like_the_tower_tokens():
@@ -95,7 +131,12 @@ def test_cli_writes_an_export_train_main_starts_from(dataset, model, tmp_path):
     proc = _cli(f"--data={dataset}", f"--out={out}", "--steps=4", "--batch=8", "--held_out=1")
     assert proc.returncode == 0, proc.stderr[-3000:]
     params, mcfg, meta = checkpoints.load_export(out)
-    assert mcfg == model.config and meta["extra"]["pretrain_vision"]["labels"] == ["blue bowl", "red cube"]
+    assert mcfg == model.config and meta["extra"]["pretrain_vision"]["labels"] == [
+        "blue bowl",
+        "red cube",
+        SKETCH_BOX,
+        SKETCH_GOAL,
+    ]
     fresh = jax.device_get(model.init(jax.random.key(stage1.get_config("tiny").seed)))
     for group in fresh:
         same = all(
