@@ -47,7 +47,8 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.max_len = {"pi0": 1280, "small": 640, "mini": 640, "tiny": 448}[variant]
     c.data.num_workers = 0
     c.data.episode_cache = 256  # decoded episodes kept per process (samples are drawn across episodes)
-    c.data.mode_balanced = True
+    c.data.mode_balanced = True  # False: reasoning and action samples in their natural proportions
+    c.data.reasoning_share = 0.5  # share of reasoning samples when mode-balanced (0.5 = eq. 1)
     c.data.corpora = ()  # stage 1: extra corpus dirs or LLaVA .json/.jsonl files (images relative to it)
     # What the policy sees and predicts (sketcher_jax.data.transforms; stored with the export).
     c.data.state_dims = 6  # leading proprio dims fed to the model (x, y, z, yaw, fingers; no velocities)

@@ -109,7 +109,7 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
         seed=cfg.seed,
         num_workers=cfg.data.num_workers,
         episode_cache=cfg.data.episode_cache,
-        reasoning_weight=0.5 if cfg.data.mode_balanced else 1.0,
+        reasoning_weight=cfg.data.reasoning_share if cfg.data.mode_balanced else None,
     )
     dataset, epoch_size = stage_dataset(
         cfg.stage,

@@ -58,6 +58,11 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
     for key in ("batch_size", "checkpoint_every", "log_every", "keep_checkpoints"):
         if cfg[key] < 1:
             raise ConfigError(f"{key} must be >= 1, got {cfg[key]}")
+    if not 0.0 < cfg.data.reasoning_share < 1.0:
+        raise ConfigError(
+            f"data.reasoning_share must be in (0, 1), got {cfg.data.reasoning_share} "
+            "(data.mode_balanced=False mixes the two modes in their natural proportions)"
+        )
     if cfg.grad_accumulation < 1 or cfg.batch_size % cfg.grad_accumulation:
         raise ConfigError(
             f"batch_size={cfg.batch_size} must be a positive multiple of "

@@ -94,19 +94,19 @@ def mode_balanced(
     action: grain.MapDataset | Sequence,
     *,
     seed: int,
-    reasoning_weight: float = 0.5,
+    reasoning_weight: float | None = 0.5,
     shard_index: int = 0,
     shard_count: int = 1,
 ) -> grain.MapDataset:
     """Infinite mix of the two modes: each side repeated and reshuffled every epoch with its own seed
-    (derived from `seed`; `EpochShuffle`), then `grain.MapDataset.mix` with weights (w, 1 - w). An empty
-    reasoning set gives the action set alone.
+    (derived from `seed`; `EpochShuffle`), then `grain.MapDataset.mix` with weights (w, 1 - w); w = None
+    takes the sets' natural proportions (no balancing). An empty reasoning set gives the action set alone.
 
     `shard_index` / `shard_count` (p / P): process p's share -- each side's shuffled stream is sliced
     `[p::P]` before the mix, so the shard has the same mode pattern as the whole stream, and the P
     shards' first n elements together are the whole stream's first P * n (as a multiset) whenever n is
     a whole number of mixing periods (2 at w = 0.5). The permutations depend on `seed` only, not on p."""
-    if not 0.0 < reasoning_weight < 1.0:
+    if reasoning_weight is not None and not 0.0 < reasoning_weight < 1.0:
         raise ValueError(f"reasoning_weight must be in (0, 1), got {reasoning_weight}")
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"need 0 <= shard_index < shard_count, got {shard_index}, {shard_count}")
@@ -120,7 +120,8 @@ def mode_balanced(
     if len(reasoning) == 0:
         return a
     r = shard(EpochShuffle(reasoning, seed_r))
-    return grain.MapDataset.mix([r, a], weights=[reasoning_weight, 1.0 - reasoning_weight])
+    w = len(reasoning) / (len(reasoning) + len(action)) if reasoning_weight is None else reasoning_weight
+    return grain.MapDataset.mix([r, a], weights=[w, 1.0 - w])
 
 
 class _EpisodeCache:
@@ -170,7 +171,7 @@ class PipelineConfig:
       batch_size: samples per batch (per process).
       seed: the sampling seed.
       samples: shapes of a sample (horizon, image size, action dim, sketch spec, norm mode).
-      reasoning_weight: share of reasoning samples (0.5 = eq. 1).
+      reasoning_weight: share of reasoning samples (0.5 = eq. 1; None = their natural share).
       num_threads / prefetch_buffer: in-process reading threads and their buffer (`ReadOptions`).
       num_workers: worker processes (`mp_prefetch`); 0 = none.
       worker_buffer: batches buffered per worker.
@@ -183,7 +184,7 @@ class PipelineConfig:
     batch_size: int
     samples: SampleConfig
     seed: int = 0
-    reasoning_weight: float = 0.5
+    reasoning_weight: float | None = 0.5
     num_threads: int = 4
     prefetch_buffer: int = 16
     num_workers: int = 0

@@ -43,6 +43,8 @@ def test_mode_balanced_frequencies():
     assert [ds[i][0] for i in range(500)] == ["r", "a"] * 250  # 3:1 weights below
     skewed = mode_balanced(list(range(5)), list(range(5, 10)), seed=0, reasoning_weight=0.75)
     assert np.mean([skewed[i] < 5 for i in range(4000)]) == pytest.approx(0.75, abs=0.01)
+    natural = mode_balanced(list(range(10)), list(range(10, 100)), seed=0, reasoning_weight=None)
+    assert np.mean([natural[i] < 10 for i in range(4000)]) == pytest.approx(0.1, abs=0.01)  # unbalanced
     only_action = mode_balanced([], list(range(7)), seed=0)
     assert sorted(only_action[i] for i in range(7)) == list(range(7))
 

@@ -195,6 +195,7 @@ def test_resume_with_ema_turned_on_stops_and_keeps_the_checkpoints(dataset, refe
         ({"data.max_len": 40}, "no room for text"),
         ({"data.max_len": 60}, "leaves only 7 text tokens"),
         ({"data.state_dims": 6}, "data.state_dims=6 but the dataset's state has 5 dims"),
+        ({"data.reasoning_share": 1.0}, "data.reasoning_share must be in"),
     ],
 )
 def test_config_errors(dataset, tmp_path, overrides, message):
