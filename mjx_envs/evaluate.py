@@ -28,7 +28,8 @@ Grasp funnel (expert and agent): `grasp_funnel` holds the share of episodes that
 of grasping their current subtask's object, in order (each stage implies the ones before): `reach`
 (tool centre point within `REACH_M` of the object in x, y), `descend` (and below the object centre +
 `DESCEND_M`), `close` (and the fingers closed by more than `CLOSE_M`), `lift` (the object's centre
-`LIFT_M` above its resting height, the expert's own test). It says where a failing policy stops.
+`LIFT_M` above its resting height, the expert's own test, while closed over it). It says where a
+failing policy stops.
 """
 
 from __future__ import annotations
@@ -126,7 +127,7 @@ def funnel_fn(env):
         reach = jnp.linalg.norm(ee[:2] - p[:2]) < REACH_M
         descend = reach & (ee[2] < p[2] + DESCEND_M)
         close = descend & (env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M)
-        lift = p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M
+        lift = close & (p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M)  # raised in the closed gripper
         return jnp.stack([reach, descend, close, lift])
 
     return jax.jit(lambda seen, s: seen | jax.vmap(one)(s))

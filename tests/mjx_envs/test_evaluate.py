@@ -220,3 +220,22 @@ def test_video_caption_wraps_to_the_frame():
     assert video_mod.wrap("pick the red block", 216) == ["pick the red block"]
     small, big = (video_mod.frame(np.zeros((64, 64, 3), np.uint8), None, c, "step 1") for c in ("", text))
     assert small.shape == big.shape  # one frame size per video, whatever the caption
+
+
+def test_funnel_stages_imply_the_ones_before():
+    """A raised object counts as `lift` only in the closed gripper over it: a block knocked up or stacked
+    by an open hand far away is no grasp (env 0); the same block held low in closed fingers passes every
+    stage (env 1)."""
+    env = mjx_envs.make("place_a2b_left", image_width=32, image_height=32)
+    reset, _, _ = evaluate.batched_env_fns(env)
+    state = reset(evaluate.eval_keys(0, 2))
+    obj = np.asarray(state.info["task"]["objs"][:, 0])  # the block to move (subtask 0)
+    xpos = np.array(state.data.xpos)
+    qpos = np.array(state.data.qpos)
+    body = env.obj_body[obj]
+    xpos[[0, 1], body, 2] += 0.05  # both blocks 5 cm up
+    qpos[1, 0:3] = xpos[1, body[1]]  # env 1: the tool centre point at the block, fingers closed on it
+    qpos[1, 4:6] = 0.01
+    state = state.replace(data=state.data.replace(xpos=xpos, qpos=qpos))
+    seen = np.asarray(evaluate.funnel_fn(env)(np.zeros((2, len(evaluate.FUNNEL)), bool), state))
+    np.testing.assert_array_equal(seen, [[False] * 4, [True] * 4])
