@@ -54,14 +54,12 @@ from train.model import make_model
 
 _LABEL = re.compile(r"\bthe (\w+ \w+)")
 SKETCH_SPEC = SketchSpec()  # room for every primitive an annotated subtask draws
+SKETCH_BOX, SKETCH_GOAL = "sketch box", "sketch goal"  # queries for the drawn sketch's primitives
 # Weight of the patch cross-entropy beside the L1 regression. Without it the pool starts uniform, the
 # regression can only learn the mean guess, and the tower sits there for 1,000 updates or more (a `small`
 # run on the GPU never left it in 2,250; benchmarks/RESULTS.md, GPU call 4): the per-patch target gives
 # the attention, and so the tower's tokens, a direct gradient towards the named object from the start.
 PATCH_CE = 0.1
-
-
-SKETCH_BOX, SKETCH_GOAL = "sketch box", "sketch goal"  # queries for the drawn sketch's primitives
 
 
 @dataclasses.dataclass(frozen=True)
