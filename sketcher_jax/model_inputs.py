@@ -17,14 +17,17 @@ from sketcher_jax.data.samples import sketch_arrays
 from sketcher_jax.models.model import Batch, Observation
 from sketcher_jax.sketch import SketchArrays, render
 
+# How the sketch is drawn on the model's sketch image (training, the agent, and stage 0's drawn frames).
+SKETCH_COLOR, SKETCH_THICKNESS = (255, 0, 0), 2.0
+
 
 def model_batch(
     batch: dict[str, Any],
     *,
     sketch: SketchArrays | None = None,
     render_sketch: bool = True,
-    color=(255, 0, 0),
-    thickness=2.0,
+    color=SKETCH_COLOR,
+    thickness=SKETCH_THICKNESS,
 ) -> Batch:
     """`models.model.Batch` from a batched sample dict (jittable): the sketch (the batch's own, or
     `sketch`, e.g. perturbed by the train step) is rendered onto the reference view (slot 2) where

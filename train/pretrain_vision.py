@@ -48,6 +48,7 @@ from sketcher_jax import checkpoints, cli, sharding
 from sketcher_jax.cli import stop_on_signals
 from sketcher_jax.data import DatasetError, EpisodeReader
 from sketcher_jax.data.samples import rescale, resize
+from sketcher_jax.model_inputs import SKETCH_COLOR, SKETCH_THICKNESS
 from sketcher_jax.models import ModelConfig, siglip
 from sketcher_jax.sketch import SketchArrays, SketchError, SketchSpec, parse, render, to_arrays
 from train.model import make_model
@@ -92,7 +93,7 @@ class GroundingFrames:
 @jax.jit
 def _draw(frames: jax.Array, arrays: SketchArrays) -> jax.Array:
     """u8[F, S, S, 3] with one sketch drawn on every frame, as `model_inputs.model_batch` draws it."""
-    return render(frames, arrays)
+    return render(frames, arrays, color=SKETCH_COLOR, thickness=SKETCH_THICKNESS)
 
 
 def grounding_frames(
