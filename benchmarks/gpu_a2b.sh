@@ -62,7 +62,7 @@ if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to lo
   el "train: vision pre-training ($PT_STEPS steps)"
   [ -d $R/pretrain ] || timeout $(left ${PT_END:-$(( TRAIN_END / 4 ))}) python -m train.pretrain_vision \
     --config configs/stage$( (( S1_STEPS > 0 )) && echo 1 || echo 3 ).py:$VARIANT --data $R/data/train \
-    --out $R/pretrain --steps $PT_STEPS --batch ${PT_BATCH:-128} --held_out ${PT_HELD_OUT:-64} > $O/pretrain_vision.txt 2>&1
+    --out $R/pretrain --steps $PT_STEPS --batch ${PT_BATCH:-128} --lr ${PT_LR:-1e-3} --held_out ${PT_HELD_OUT:-64} > $O/pretrain_vision.txt 2>&1
   [ -d $R/pretrain ] && INIT=(--config.init_from=$R/pretrain)
   el "stage 0: $( { grep -o 'mean guess.*' $O/pretrain_vision.txt; grep 'step [0-9]*:\|stopped' $O/pretrain_vision.txt |
     tail -2; } | tr -s '\n ' '  ')"
@@ -91,7 +91,7 @@ train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
 wait
 
-el "eval: $ENVS held-out envs per task and row ($(left $END) s left; 5 rows compiling side by side need about 110)"
+el "eval: $ENVS held-out envs per task and row ($(left $END) s left; three rows + two diagnostics took about 130 s in GPU call 3, six + two did not finish in 118 s in call 5)"
 ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
     --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${@:4}" > $O/eval_$1_$3.log 2>&1

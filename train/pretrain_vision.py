@@ -61,6 +61,7 @@ SKETCH_BOX, SKETCH_GOAL = "sketch box", "sketch goal"  # queries for the drawn s
 # run on the GPU never left it in 2,250; benchmarks/RESULTS.md, GPU call 4): the per-patch target gives
 # the attention, and so the tower's tokens, a direct gradient towards the named object from the start.
 PATCH_CE = 0.1
+CLIP_NORM = 1.0  # global gradient-norm clip of the stage-0 updates
 
 
 @dataclasses.dataclass(frozen=True)
@@ -214,7 +215,10 @@ def pretrain_vision(
     head = LocateHead(cfg, len(data.labels))
     params = jax.jit(head.init, out_shardings=rep)(jax.random.key(seed), data.images[:1], data.query[:1])
     params = {**params["params"], "img": jax.device_put(tower, rep)}
-    tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, max(1, min(200, steps // 10)), steps), 1e-4)
+    # Clipped: at `small` (ViT-S, 112 px, LR 1e-3) unclipped updates threw the tower back to the mean
+    # guess after it had left it (GPU, held-out 12.6 px at step 1,200, 18.4 px at 1,600).
+    schedule = optax.warmup_cosine_decay_schedule(0.0, lr, max(1, min(200, steps // 10)), steps)
+    tx = optax.chain(optax.clip_by_global_norm(CLIP_NORM), optax.adamw(schedule, weight_decay=1e-4))
     opt_state = jax.jit(tx.init, out_shardings=rep)(params)
 
     patch = cfg.vision.patch_size
