@@ -53,6 +53,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     # What the policy sees and predicts (sketcher_jax.data.transforms; stored with the export).
     c.data.state_dims = 6  # leading proprio dims fed to the model (x, y, z, yaw, fingers; no velocities)
     c.data.delta_action_dims = 4  # x, y, z, yaw targets relative to the current pose (gripper absolute)
+    c.data.sketch_state = False  # the sketch's grasp point and goal also in the state's last 6 dims
     # Ablation rows (train.experiment): what the training targets and renders contain.
     c.data.sketch_primitives = ()  # empty: all; else the kept subset of ("box", "keypoint", "arrow")
     c.data.spatial_reasoning = True  # False: the sketch JSON follows the temporal reasoning directly

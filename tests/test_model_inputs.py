@@ -69,3 +69,67 @@ def test_policy_pads_the_state_like_the_samples():
     too_many = np.zeros((1, mcfg.action_dim + 1), np.float32)
     with pytest.raises(ValueError, match=f"state has {mcfg.action_dim + 1} dims, more than action_dim"):
         pol.model_state(too_many)
+
+
+def _sketch_batch(sketches, valid, state_dim=16, size=64):
+    from sketcher_jax.sketch import to_arrays
+
+    arrays = [to_arrays(s, width=size, height=size) for s in sketches]
+    batch = {
+        samples.SKETCH_PREFIX + f: np.stack([np.asarray(getattr(a, f)) for a in arrays])
+        for f in samples.SKETCH_FIELDS
+    }
+    B = len(sketches)
+    batch.update(
+        images=np.zeros((B, 3, size, size, 3), np.uint8),
+        image_mask=np.ones((B, 3), bool),
+        sketch_valid=np.asarray(valid),
+        tokens=np.zeros((B, 4), np.int32),
+        input_mask=np.ones((B, 4), bool),
+        ar_mask=np.zeros((B, 4), bool),
+        state=np.arange(B * state_dim, dtype=np.float32).reshape(B, state_dim),
+        loss_mask=np.zeros((B, 4), bool),
+        actions=np.zeros((B, 4, state_dim), np.float32),
+        action_mask=np.zeros((B, 4, state_dim), bool),
+    )
+    return batch
+
+
+def test_sketch_in_state_carries_the_grasp_point_and_goal():
+    """The state's last 6 dims: grasp point (keypoint, else box centre) and goal (star, else arrow end)
+    as u, v in [-1, 1], then presence flags; zeros for an invalid sketch; the other dims untouched."""
+    from sketcher_jax.sketch import Sketch
+
+    full = Sketch(
+        boxes=((8, 8, 24, 16),), points=((16, 12),), star_points=((48, 32),), arrows=((16, 12, 48, 32),)
+    )
+    box_arrow = Sketch(boxes=((8, 8, 24, 16),), arrows=((16, 12, 40, 60),))
+    batch = _sketch_batch([full, box_arrow, full], valid=[True, True, False])
+    plain = np.asarray(model_inputs.model_batch(batch, render_sketch=False).obs.state)
+    np.testing.assert_array_equal(plain, batch["state"])
+    state = np.asarray(model_inputs.model_batch(batch, render_sketch=False, sketch_in_state=True).obs.state)
+    np.testing.assert_array_equal(state[:, :-6], batch["state"][:, :-6])
+    to_unit = lambda *px: [p / 64 * 2 - 1 for p in px]  # noqa: E731
+    np.testing.assert_allclose(state[0, -6:], [*to_unit(16, 12, 48, 32), 1, 1], atol=1e-6)
+    np.testing.assert_allclose(state[1, -6:], [*to_unit(16, 12, 40, 60), 1, 1], atol=1e-6)
+    np.testing.assert_array_equal(state[2, -6:], np.zeros(6))
+
+
+def test_sketch_in_state_needs_free_state_dims():
+    from sketcher_jax.data.transforms import PolicyIO
+    from train.input import ConfigError, check_dims
+
+    mcfg = get_model_config("tiny")
+    info = {"features": {"state": {"shape": [13]}, "action": {"shape": [5]}}}
+    check_dims(info, PolicyIO(state_dims=6, sketch_state=True), mcfg, "tiny")
+    with pytest.raises(ConfigError, match="data.sketch_state needs the state's last 6 dims"):
+        check_dims(info, PolicyIO(state_dims=None, sketch_state=True), mcfg, "tiny")
+    pol = policy.Policy(
+        SketcherModel(mcfg),
+        None,
+        Tokenizer(),
+        max_len=mcfg.image_tokens + 17 + mcfg.action_horizon,
+        io=PolicyIO(sketch_state=True),
+    )
+    with pytest.raises(ValueError, match="only 10 of action_dim=16 are free"):
+        pol.model_state(np.zeros((1, 13), np.float32))

@@ -148,6 +148,7 @@ def make_update(
         loss=LossWeights(cfg.loss.text, cfg.loss.action),
         ema_decay=cfg.optimizer.ema_decay,
         frozen=tuple(cfg.optimizer.frozen),
+        sketch_in_state=bool(cfg.data.sketch_state),
     )
     state_sh = jax.tree.map(lambda x: x.sharding, state)
     return jax.jit(

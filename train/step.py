@@ -51,6 +51,9 @@ class StepConfig:
     loss: LossWeights = LossWeights()
     ema_decay: float = 0.0
     frozen: tuple[str, ...] = ()  # parameter groups not trained (the optimiser's `optimizer.frozen`)
+    sketch_in_state: bool = (
+        False  # the (perturbed) sketch's point and goal also in the state (data.sketch_state)
+    )
 
     def __post_init__(self):
         unknown = set(self.frozen) - set(PARAM_GROUPS)
@@ -70,7 +73,7 @@ def augmented_batch(raw: dict, rng: jax.Array, cfg: StepConfig) -> Batch:
         arrays = jax.vmap(
             lambda k, a: sketch.perturb(k, a, min_iou=cfg.min_iou, point_radius=cfg.point_radius)
         )(keys, arrays)
-    return model_batch(raw, sketch=arrays)
+    return model_batch(raw, sketch=arrays, sketch_in_state=cfg.sketch_in_state)
 
 
 def make_train_step(model: SketcherModel, tx: optax.GradientTransformation, cfg: StepConfig):

@@ -139,7 +139,13 @@ class Policy:
         state = self.io.state(state)
         if self.norm_stats is not None:
             state = normalize(state, self.norm_stats.state, self.norm_mode)
-        return pad_dims(state.astype(np.float32), self.model.config.action_dim, what="state")
+        width = self.model.config.action_dim
+        if self.io.sketch_state and state.shape[-1] > self.io.state_room(width):
+            raise ValueError(
+                f"state has {state.shape[-1]} dims; with the sketch in the state only "
+                f"{self.io.state_room(width)} of action_dim={width} are free"
+            )
+        return pad_dims(state.astype(np.float32), width, what="state")
 
     def env_actions(self, chunk: np.ndarray, action_dim: int, state: np.ndarray) -> np.ndarray:
         """Model chunk f32[B, H, action_dim_model] -> env actions f32[B, H, action_dim] (unnormalised,
@@ -207,7 +213,7 @@ class Policy:
 
     def _decide(self, params, batch, force_action):
         model, c = self.model, self.model.config
-        obs = model_batch(batch).obs
+        obs = model_batch(batch, sketch_in_state=self.io.sketch_state).obs
         cache, gate_logits = model.prefill(params, obs, max_decode_len=1 + self.max_reasoning_tokens)
         choice = jnp.where(gate_logits[:, 0] > gate_logits[:, 1], c.bor_id, c.boa_id)
         gate = jnp.where(force_action, c.boa_id, choice).astype(jnp.int32)

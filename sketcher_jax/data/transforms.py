@@ -24,6 +24,9 @@ import numpy as np
 
 from sketcher_jax.data.normalize import NormStats, StatsAccumulator
 
+# State dims `sketch_state` takes at the end of the padded state (model_inputs.sketch_state fills them).
+SKETCH_STATE_DIMS = 6
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicyIO:
@@ -34,10 +37,13 @@ class PolicyIO:
       delta_action_dims: leading action dims predicted relative to state[:delta_action_dims]
         (0: absolute actions). Requires those action and state dims to mean the same quantity
         (MJX: x, y, z, yaw targets vs qpos x, y, z, yaw).
+      sketch_state: the state's last dims also carry the current sketch's grasp point and goal
+        (`model_inputs.sketch_state`, filled where the sketch is rendered, in training and the agent).
     """
 
     state_dims: int | None = None
     delta_action_dims: int = 0
+    sketch_state: bool = False
 
     def __post_init__(self):
         if self.state_dims is not None and self.state_dims < 0:
@@ -54,11 +60,16 @@ class PolicyIO:
         return cls(
             state_dims=None if dims is None or dims < 0 else int(dims),
             delta_action_dims=int(get("delta_action_dims", 0)),
+            sketch_state=bool(get("sketch_state", False)),
         )
 
     @property
     def identity(self) -> bool:
         return self.state_dims is None and self.delta_action_dims == 0
+
+    def state_room(self, width: int) -> int:
+        """How many dims of a padded state of `width` the proprio may fill (the rest is the sketch's)."""
+        return width - (SKETCH_STATE_DIMS if self.sketch_state else 0)
 
     def _check(self, proprio: np.ndarray, action_dim: int) -> None:
         d = self.delta_action_dims
