@@ -74,7 +74,7 @@ def check_dims(info: dict, io: PolicyIO, mcfg: ModelConfig, variant: str) -> Non
             f"the dataset has state {dims['state']}, action {dims['action']}"
         )
     used = dims["state"] if io.state_dims is None else io.state_dims
-    if used > io.state_room(mcfg.action_dim):
+    if io.sketch_state and used > io.state_room(mcfg.action_dim):
         raise ConfigError(
             f"data.sketch_state needs the state's last {mcfg.action_dim - io.state_room(mcfg.action_dim)} "
             f"dims, but the policy state has {used} of action_dim={mcfg.action_dim} (variant {variant})"
