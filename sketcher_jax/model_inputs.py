@@ -9,9 +9,9 @@ with the same JAX rasteriser (`sketch.render`) in training (`train.step`) and in
 With `sketch_state` the state's last `SKETCH_STATE_DIMS` dims also carry the sketch's grasp point and
 goal as numbers (`sketch_state`), so the action expert reads them next to the pose in its own stream.
 Why: a policy cloned from the expert needs the object and goal to about 1 cm (benchmarks/privileged_bc.py:
-given them exactly it succeeds on 0.88 of held-out layouts, given them 2 cm off on 0.22), which the
-sketch image's pixels hold (1 px at 64 px is 1-1.6 cm on the table) but which 1,500-3,000 updates never
-taught the expert to read off the image (swapping the sketch image moved the chunk by 2-17 mm).
+given them exactly it succeeds on 127 / 128 held-out layouts, 2 cm off on 66 / 128; given the sketch's two
+points in whole 64-px pixels on 120 / 128). The sketch image holds that, but 1,500-3,000 updates never
+taught the expert to read it off the pixels (swapping the sketch image moved the chunk by 2-17 mm).
 """
 
 from __future__ import annotations

@@ -51,9 +51,8 @@ class StepConfig:
     loss: LossWeights = LossWeights()
     ema_decay: float = 0.0
     frozen: tuple[str, ...] = ()  # parameter groups not trained (the optimiser's `optimizer.frozen`)
-    sketch_in_state: bool = (
-        False  # the (perturbed) sketch's point and goal also in the state (data.sketch_state)
-    )
+    # The (perturbed) sketch's grasp point and goal also in the state (data.sketch_state).
+    sketch_in_state: bool = False
 
     def __post_init__(self):
         unknown = set(self.frozen) - set(PARAM_GROUPS)
