@@ -8,10 +8,14 @@ subtask's object is and where it must go (relative to the gripper), plus the pos
 `--execute` actions of each in closed loop on the held-out evaluation layouts (`evaluate.eval_keys`),
 and repeats the evaluation with a per-episode offset of N(0, sigma^2) per axis added to the object and
 goal positions it is given: a grounding error of sigma mm. The success-vs-sigma curve says how well the
-vision pathway has to locate things before any policy trained this way can succeed.
+vision pathway has to locate things before any policy trained this way can succeed. With `--features
+sketch` it is given the sketch's grasp point and goal star in ego-image pixels instead (latched at the
+subtask's start, as the agent keeps its sketch; `--integer` rounds them as the reasoning text writes
+them), and sigma is in pixels: how well the reasoner has to place them.
 
     python benchmarks/privileged_bc.py --task place_a2b_left --episodes 350 --action-noise 0.03 \
         --sigma 0,5,10,20,40 --out runs/privileged
+    python benchmarks/privileged_bc.py --features sketch --integer --sigma 0,1,2,4 --out runs/priv_sketch
 
 Prints one JSON line per sigma (success, 95 % Wilson interval, grasp funnel) and writes them to
 `OUT/privileged_bc.json`. No images are rendered, so it runs in minutes on the CPU.
@@ -120,7 +124,7 @@ def collect(env, feat, num_episodes: int, action_noise: float, seed: int, chunk:
 def chunk_targets(actions: np.ndarray, pose: np.ndarray, horizon: int) -> np.ndarray:
     """f32[N, T, H, 5]: the next `horizon` actions from each step (the last one repeated past the
     end), the pose dims relative to the pose at that step."""
-    n, t, a = actions.shape
+    t = actions.shape[1]
     idx = np.minimum(np.arange(t)[:, None] + np.arange(horizon)[None], t - 1)  # [T, H]
     chunks = actions[:, idx]  # [N, T, H, A]
     chunks[..., :POSE_DIMS] -= pose[:, :, None, :]
