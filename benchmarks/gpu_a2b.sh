@@ -10,7 +10,8 @@
 # stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). RESUME=1 (a second call on the same warm machine) resumes both stage-3 runs from
-# their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates again.
+# their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates again;
+# stage 0 and stage 1 are reused as the first call left them.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
 # finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
@@ -47,7 +48,7 @@ EOF
 }
 
 train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = config overrides
-  if (( ${RESUME:-0} )); then el "train $1: resuming from its checkpoint (a previous call on this machine)"
+  if (( ${RESUME:-0} )) && [ "$3" = 3 ]; then el "train $1: resuming from its checkpoint (a previous call on this machine)"
   elif [ -d $R/$1/export ]; then el "train $1: reusing $R/$1/export (a previous call on this machine)"; return
   fi
   timeout -s TERM $(left $2) python -m train.main --config configs/stage$3.py:$VARIANT --workdir $R/$1 \
@@ -74,7 +75,8 @@ if (( S1_STEPS > 0 )); then
   TRAIN_BATCH=${S1_BATCH:-$BATCH} train stage1 $S1_END 1 --config.num_train_steps=$S1_STEPS \
     --config.data.max_len=${S1_LEN:-320} "${INIT[@]}" ${S1_EXTRA:-}
   INIT=(--config.init_from=$R/stage1/export)
-  python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} > $O/grounding_stage1.txt 2>&1 <<'EOF' &
+  [ -s $O/grounding_stage1.txt ] || python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} \
+    > $O/grounding_stage1.txt 2>&1 <<'EOF' &
 import json, sys
 from sketcher_jax.agent import Policy, format_grounding, grounding_report
 policy = Policy.load(sys.argv[1])
