@@ -101,6 +101,11 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
     text_len = seq.text_len(mcfg.num_images)
     if text_len < 16:
         raise ConfigError(f"data.max_len={cfg.data.max_len} leaves only {text_len} text tokens")
+    if not 0 <= cfg.data.action_text_len <= text_len:
+        raise ConfigError(
+            f"data.action_text_len={cfg.data.action_text_len} must be in [0, {text_len}] "
+            f"(the text length data.max_len={cfg.data.max_len} leaves)"
+        )
     micro = cfg.batch_size // cfg.grad_accumulation
     samples = SampleConfig(
         mcfg.action_horizon,
@@ -116,7 +121,11 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
         num_workers=cfg.data.num_workers,
         episode_cache=cfg.data.episode_cache,
         reasoning_weight=cfg.data.reasoning_share if cfg.data.mode_balanced else None,
+        action_text_len=cfg.data.action_text_len,
     )
+    if cfg.data.action_text_len and cfg.stage == 3:  # the FLOP count: action batches are shorter
+        w = cfg.data.reasoning_share if cfg.data.mode_balanced else 1.0
+        text_len = round(w * text_len + (1 - w) * cfg.data.action_text_len)
     dataset, epoch_size = stage_dataset(
         cfg.stage,
         path,

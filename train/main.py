@@ -186,6 +186,11 @@ class _Rates:
         }
 
 
+# Logged metrics are means over the micro-steps since the last log point, not the last step's: with
+# `data.action_text_len` the batches alternate between the modes, and a single step would show one.
+_add_metrics = jax.jit(lambda a, b: jax.tree.map(jnp.add, a, b))
+
+
 def loop(
     cfg: ml_collections.ConfigDict,
     state: TrainState,
@@ -201,16 +206,18 @@ def loop(
     total_micro: int,
     stop: threading.Event,
 ) -> dict:
-    """Micro-steps from the state's step to `total_micro`: log every `log_every`, evaluate every
-    `eval_every`, checkpoint every `checkpoint_every` and at the end or on `stop`; returns the last
-    logged metrics."""
+    """Micro-steps from the state's step to `total_micro`: log every `log_every` (means over the steps
+    since the last log point), evaluate every `eval_every`, checkpoint every `checkpoint_every` and at
+    the end or on `stop`; returns the last logged metrics."""
     accum, rng = cfg.grad_accumulation, jax.random.key(cfg.seed + 1)
     start = int(state.step)
     last: dict = {}
+    window, n_window = None, 0  # metrics summed on the device since the last log point
     bar = None  # starts after the first step, so that compilation is not counted as a step
     try:
         for i in range(start, total_micro):
             state, m = update(state, device_put(next(data_iter), mesh), rng)
+            window, n_window = (m if window is None else _add_metrics(window, m)), n_window + 1
             rates.n += 1
             done = i + 1
             if bar is None:
@@ -221,14 +228,15 @@ def loop(
             else:
                 bar.update(1)
             if done % cfg.log_every == 0 or done == total_micro:
-                m = jax.device_get(m)
+                m = jax.device_get(window)
                 last = {
                     "step": done,
-                    **{k: float(v) for k, v in m.items()},
+                    **{k: float(v) / n_window for k, v in m.items()},
                     **rates.record(float(m["text_tokens"])),
                     **{f"lr/{g}": float(s(done // accum)) for g, s in schedules.items()},
                 }
                 metrics_log.write(done, last)
+                window, n_window = None, 0
                 bar.set_postfix(loss=f"{last['loss']:.4f}")
             if evaluator is not None and (done % cfg.eval_every == 0 or done == total_micro):
                 scores = evaluator(state.params)

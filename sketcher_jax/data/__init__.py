@@ -31,6 +31,7 @@ from sketcher_jax.data.episodes import (
 from sketcher_jax.data.normalize import DimStats, NormStats, compute_stats, normalize, unnormalize
 from sketcher_jax.data.pipeline import (
     PipelineConfig,
+    TrimText,
     device_put,
     make_dataset,
     measure_throughput,
@@ -92,6 +93,7 @@ __all__ = [
     "Subtask",
     "TextSample",
     "TextSampleBuilder",
+    "TrimText",
     "annotate",
     "build_corpus",
     "build_stage1_corpus",

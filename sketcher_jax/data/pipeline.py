@@ -106,6 +106,20 @@ def mode_balanced(
     `[p::P]` before the mix, so the shard has the same mode pattern as the whole stream, and the P
     shards' first n elements together are the whole stream's first P * n (as a multiset) whenever n is
     a whole number of mixing periods (2 at w = 0.5). The permutations depend on `seed` only, not on p."""
+    r, a, w = _mode_streams(
+        reasoning,
+        action,
+        seed=seed,
+        reasoning_weight=reasoning_weight,
+        shard_index=shard_index,
+        shard_count=shard_count,
+    )
+    return a if r is None else grain.MapDataset.mix([r, a], weights=[w, 1.0 - w])
+
+
+def _mode_streams(reasoning, action, *, seed, reasoning_weight, shard_index, shard_count):
+    """(reasoning stream or None when the set is empty, action stream, reasoning weight): each mode's
+    refs repeated in a fresh seeded permutation every epoch and sliced to this process's shard."""
     if reasoning_weight is not None and not 0.0 < reasoning_weight < 1.0:
         raise ValueError(f"reasoning_weight must be in (0, 1), got {reasoning_weight}")
     if not 0 <= shard_index < shard_count:
@@ -118,10 +132,31 @@ def mode_balanced(
     shard = lambda d: d[shard_index::shard_count] if shard_count > 1 else d  # noqa: E731
     a = shard(EpochShuffle(action, seed_a))
     if len(reasoning) == 0:
-        return a
+        return None, a, 0.0
     r = shard(EpochShuffle(reasoning, seed_r))
     w = len(reasoning) / (len(reasoning) + len(action)) if reasoning_weight is None else reasoning_weight
-    return grain.MapDataset.mix([r, a], weights=[w, 1.0 - w])
+    return r, a, w
+
+
+TEXT_KEYS = ("tokens", "input_mask", "ar_mask", "loss_mask")  # the sample arrays of text length L
+
+
+class TrimText(grain.transforms.Map):
+    """grain transform on a batch: the text arrays (`TEXT_KEYS`) cut to their first `length` tokens.
+
+    Only padding may go: a sample with more valid tokens is an error that names the setting."""
+
+    def __init__(self, length: int):
+        self.length = length
+
+    def map(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        used = int(batch["input_mask"].sum(axis=-1).max())
+        if used > self.length:
+            raise ValueError(
+                f"an action sample has {used} text tokens, more than data.action_text_len={self.length}: "
+                "raise it (or 0: action batches keep the full text length)"
+            )
+        return {k: v[:, : self.length] if k in TEXT_KEYS else v for k, v in batch.items()}
 
 
 class _EpisodeCache:
@@ -179,6 +214,11 @@ class PipelineConfig:
       normalize: normalise state/action with the model-space norm stats (`transforms.policy_norm_stats`).
       shard_index / shard_count: this process's share of the stream (None = jax.process_index/count):
         each mode is sharded before the mix (`mode_balanced`), so every process's stream is balanced.
+      action_text_len: 0, or batches of one mode each, where action batches carry only this many text
+        tokens (`TrimText`; the prompt and gate of an action sample are ~40 tokens of a text length
+        sized for the reasoning, so the rest is padding the step would compute on). Reasoning batches
+        keep the full length, so the step compiles for two shapes. The modes then alternate between
+        batches (with weights w, 1 - w over batches) instead of within them.
     """
 
     batch_size: int
@@ -193,6 +233,11 @@ class PipelineConfig:
     normalize: bool = True
     shard_index: int | None = None
     shard_count: int | None = None
+    action_text_len: int = 0
+
+    def __post_init__(self):
+        if self.action_text_len < 0:
+            raise ValueError(f"action_text_len must be >= 0, got {self.action_text_len}")
 
 
 def make_dataset(
@@ -217,20 +262,20 @@ def make_dataset(
         import jax
 
         index, count = jax.process_index(), jax.process_count()
-    ds = mode_balanced(
-        list(r_refs),
-        list(a_refs),
-        seed=config.seed,
-        reasoning_weight=config.reasoning_weight,
-        shard_index=index,
-        shard_count=count,
-    )
+    make = MakeSample(reader, builder, config.episode_cache)
     # Batching the MapDataset (before the iterator) makes each batch a function of its index alone, so
     # the workers of mp_prefetch (which slice the dataset) yield whole batches in order and the stream
     # does not depend on the number of workers or threads.
-    ds = ds.map(MakeSample(reader, builder, config.episode_cache)).batch(
-        config.batch_size, drop_remainder=True
+    batch = lambda d: d.map(make).batch(config.batch_size, drop_remainder=True)  # noqa: E731
+    mix = dict(
+        seed=config.seed, reasoning_weight=config.reasoning_weight, shard_index=index, shard_count=count
     )
+    if config.action_text_len:  # one mode per batch; action batches without the text padding
+        r, a, w = _mode_streams(list(r_refs), list(a_refs), **mix)
+        a = batch(a).map(TrimText(config.action_text_len))
+        ds = a if r is None else grain.MapDataset.mix([batch(r), a], weights=[w, 1.0 - w])
+    else:
+        ds = batch(mode_balanced(list(r_refs), list(a_refs), **mix))
     read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch_buffer)
     it = ds.to_iter_dataset(read)
     if config.num_workers > 0:

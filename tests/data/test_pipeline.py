@@ -10,6 +10,7 @@ import pytest
 
 from sketcher_jax.data import (
     PipelineConfig,
+    TrimText,
     device_put,
     make_dataset,
     measure_throughput,
@@ -89,6 +90,34 @@ def test_batches_and_determinism(dataset, sequences, config):
     assert same(
         batches, take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, num_threads=1))), 6)
     )
+
+
+def test_action_text_len_gives_one_mode_per_batch_and_cuts_only_padding(dataset, sequences, config):
+    """data.action_text_len: every batch holds one mode; action batches keep the first K text tokens
+    (all of their valid ones) and reasoning batches the full length; the modes alternate by weight."""
+    K = 64
+    trimmed = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, action_text_len=K))), 8)
+    modes = [bool(b["is_action"][0]) for b in trimmed]
+    assert all((b["is_action"] == m).all() for b, m in zip(trimmed, modes))
+    assert modes.count(True) == modes.count(False) == 4  # w = 0.5 over batches
+    for b, is_action in zip(trimmed, modes):
+        assert b["tokens"].shape == (4, K if is_action else 320)
+        assert all(b[k].shape == b["tokens"].shape for k in ("input_mask", "ar_mask", "loss_mask"))
+    # only padding goes: in the mixed full-length stream, action rows hold nothing past K
+    mixed = next(iter(make_dataset(dataset, sequences, config)))
+    rows = {k: v[mixed["is_action"]] for k, v in mixed.items()}
+    assert rows["input_mask"].any(axis=1).all() and not rows["input_mask"][:, K:].any()
+    cut = TrimText(K).map(rows)
+    np.testing.assert_array_equal(cut["tokens"], rows["tokens"][:, :K])
+    np.testing.assert_array_equal(cut["images"], rows["images"])
+    with pytest.raises(ValueError, match="data.action_text_len=8"):
+        TrimText(8).map(rows)
+    assert len({b["tokens"].tobytes() for b in trimmed}) == 8
+    # deterministic and restorable like the mixed stream
+    again = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, action_text_len=K))), 8)
+    assert same(trimmed, again)
+    with pytest.raises(ValueError, match="action_text_len"):
+        dataclasses.replace(config, action_text_len=-1)
 
 
 def test_restore_exact(dataset, sequences, config):

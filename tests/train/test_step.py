@@ -88,6 +88,31 @@ def test_train_step_learns_and_is_deterministic(model):
     assert again == losses[:3]
 
 
+def test_action_batch_without_text_padding_has_the_same_loss_and_gradient(model):
+    """data.action_text_len cuts action batches to their valid text (`TrimText`): the padding is masked
+    out of attention and loss, so the step's loss, metrics and gradient are those of the full batch."""
+    from sketcher_jax.data import TrimText
+
+    raw = raw_batch(model)
+    action = {k: v[raw["is_action"]] for k, v in raw.items()}
+    cut = TrimText(48).map(action)
+    assert cut["tokens"].shape[1] == 48 < action["tokens"].shape[1]
+    params = model.init(jax.random.key(0))
+
+    @jax.jit
+    def loss_and_grad(params, raw):
+        fn = lambda p: model.loss(p, augmented_batch(raw, jax.random.key(2), StepConfig()), jax.random.key(3))  # noqa: E731
+        return jax.value_and_grad(fn, has_aux=True)(params)
+
+    (full_loss, full_m), full_g = loss_and_grad(params, action)
+    (cut_loss, cut_m), cut_g = loss_and_grad(params, cut)
+    np.testing.assert_allclose(float(cut_loss), float(full_loss), rtol=1e-5)
+    for k in ("text_loss", "action_loss", "token_accuracy", "gate_accuracy", "text_tokens"):
+        np.testing.assert_allclose(float(cut_m[k]), float(full_m[k]), rtol=1e-5, atol=1e-7)
+    for a, b in zip(jax.tree.leaves(cut_g), jax.tree.leaves(full_g)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
 # -- frozen groups and gradient accumulation -------------------------------------------------------------
 
 DECAY = 0.5
