@@ -228,11 +228,11 @@ def loop(
             else:
                 bar.update(1)
             if done % cfg.log_every == 0 or done == total_micro:
-                m = jax.device_get(window)
+                m = {k: float(v) / n_window for k, v in jax.device_get(window).items()}
                 last = {
                     "step": done,
-                    **{k: float(v) / n_window for k, v in m.items()},
-                    **rates.record(float(m["text_tokens"])),
+                    **m,
+                    **rates.record(m["text_tokens"]),
                     **{f"lr/{g}": float(s(done // accum)) for g, s in schedules.items()},
                 }
                 metrics_log.write(done, last)
