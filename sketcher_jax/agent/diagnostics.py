@@ -11,7 +11,10 @@ env (normalisation, padding, chunk offsets). These numbers tell them apart (issu
   reasoning  at reasoning samples, with the memory of the plans before: how often the gate reasons,
              and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
              rejects), the subtask text's exact-match rate and the sketch's box IoU and point / star
-             errors (px, `data.annotate.compare_sketches`) against the plan's ground truth.
+             errors (px, `data.annotate.compare_sketches`) against the plan's ground truth, and how
+             many of the decoded sketches are distinct (next to the same share of the ground truth):
+             a reasoner that writes a few memorised templates whatever the image shows is ungrounded
+             even when its errors look moderate.
   grounding  (`grounding_report`, also for stage-1 models) greedy answers to the stage-1 grounding and
              pointing questions (`data.corpora.stage1_samples`) on held-out frames: box IoU, box-centre
              and point errors in px. It tells whether the image pathway has formed at all.
@@ -184,7 +187,7 @@ def _per_dim(abs_rows: np.ndarray, units) -> dict[str, float]:
 def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int) -> dict:
     """Gate and greedy-reasoning scores at reasoning samples (see the module docstring)."""
     bor, S = policy.model.config.bor_id, policy.image_size
-    reasons, failures, exact, scores = [], 0, [], []
+    reasons, failures, exact, scores, got, truths = [], 0, [], [], [], []
     for b, rows, n in _batches(moments, batch_size):
         cache, logits, gate, _ = policy.decide(
             policy.params, _inputs(policy, rows), np.zeros(len(rows), bool)
@@ -207,6 +210,8 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
                 continue
             exact.append(r.subtask == text)
             scores.append(compare_sketches(sketch, truth))
+            got.append(repr(sketch))
+            truths.append(repr(truth))
     decoded = len(exact)
     return {
         "n": len(moments),
@@ -217,6 +222,8 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
         "box_iou": _mean([s.box_iou for s in scores]),
         "point_error_px": _mean([s.point_error for s in scores]),
         "star_error_px": _mean([s.star_error for s in scores]),
+        "distinct_sketches": len(set(got)) / len(got) if got else None,
+        "distinct_truth": len(set(truths)) / len(truths) if truths else None,
     }
 
 
@@ -428,6 +435,8 @@ def format_report(d: dict) -> str:
         f"reasoning: {r['n']} samples, gate reasons {num(r['gate_reason_rate'], 0)}; "
         f"{r['decoded']} decoded: parse failures {num(r['parse_failure_rate'], 0)}, "
         f"subtask exact {num(r['subtask_exact_match'], 0)}, box IoU {num(r['box_iou'], 0)}, "
-        f"point error {num(r['point_error_px'], 0, 1)} px, star error {num(r['star_error_px'], 0, 1)} px"
+        f"point error {num(r['point_error_px'], 0, 1)} px, star error {num(r['star_error_px'], 0, 1)} px, "
+        f"distinct sketches {num(r.get('distinct_sketches'), 0)} "
+        f"(ground truth {num(r.get('distinct_truth'), 0)})"
     )
     return "\n".join(lines)

@@ -160,6 +160,12 @@ def test_reasoning_scores(setup):
     assert good["parse_failure_rate"] == 0.0 and good["subtask_exact_match"] == 1.0
     assert good["box_iou"] == pytest.approx(1.0) and good["point_error_px"] == pytest.approx(0.0, abs=1e-6)
     assert good["star_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["distinct_sketches"] == good["distinct_truth"] > 1 / n
+    # one memorised sketch whatever the frame: parsed, but only 1 of n distinct
+    same = open_loop_report(scripted(policy, [targets[0]] * n), episodes, num_samples=n, batch_size=BATCH)
+    assert same["reasoning"]["parse_failure_rate"] == 0.0
+    assert same["reasoning"]["distinct_sketches"] == pytest.approx(1 / n)
+    assert "distinct sketches" in format_report(same)
     bad = open_loop_report(
         scripted(policy, ["Subtask: wave."] * n), episodes, num_samples=n, batch_size=BATCH
     )
