@@ -114,8 +114,13 @@ def test_action_text_len_gives_one_mode_per_batch_and_cuts_only_padding(dataset,
         TrimText(8).map(rows)
     assert len({b["tokens"].tobytes() for b in trimmed}) == 8
     # deterministic and restorable like the mixed stream
-    again = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, action_text_len=K))), 8)
-    assert same(trimmed, again)
+    cfg = dataclasses.replace(config, action_text_len=K)
+    it = iter(make_dataset(dataset, sequences, cfg))
+    assert same(take(it, 3), trimmed[:3])
+    state = it.get_state()
+    restored = iter(make_dataset(dataset, sequences, cfg))
+    restored.set_state(state)
+    assert same(take(restored, 5), trimmed[3:])
     with pytest.raises(ValueError, match="action_text_len"):
         dataclasses.replace(config, action_text_len=-1)
 
