@@ -49,8 +49,9 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.episode_cache = 256  # decoded episodes kept per process (samples are drawn across episodes)
     c.data.mode_balanced = True  # False: reasoning and action samples in their natural proportions
     c.data.reasoning_share = 0.5  # share of reasoning samples when mode-balanced (0.5 = eq. 1)
-    # > 0: stage 3 batches hold one mode each, and action batches only this many text tokens (their
-    # prompt + gate; the rest of max_len is padding sized for the reasoning). 0: mixed, full-length.
+    # > 0: every stage-3 micro-batch comes as a reasoning part (reasoning_share of it) and an action part
+    # of only this many text tokens (prompt + gate; the rest of max_len is padding sized for the
+    # reasoning), one update over both. 0: mixed batches, full length.
     c.data.action_text_len = 0
     c.data.corpora = ()  # stage 1: extra corpus dirs or LLaVA .json/.jsonl files (images relative to it)
     # What the policy sees and predicts (sketcher_jax.data.transforms; stored with the export).

@@ -22,12 +22,14 @@ from sketcher_jax.data import (
     PipelineConfig,
     PolicyIO,
     SampleConfig,
+    mode_split,
     policy_norm_stats,
     read_info,
     stage_dataset,
 )
 from sketcher_jax.models import ModelConfig
 from sketcher_jax.text import SequenceBuilder, Tokenizer
+from train.optimizer import micro_steps
 
 
 class ConfigError(ValueError):
@@ -37,7 +39,8 @@ class ConfigError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class Input:
     """The run's data: `dataset` yields host-local micro-batches (numpy dicts) of `micro_batch` samples
-    over all processes; `text_len` is the text tokens per sequence (for the FLOP count)."""
+    over all processes, each as `mode_parts` consecutive one-mode batches when `data.action_text_len`
+    splits it; `text_len` is the mean text tokens per sequence (for the FLOP count)."""
 
     dataset: grain.IterDataset
     path: Path
@@ -45,6 +48,7 @@ class Input:
     epoch_size: int
     micro_batch: int
     text_len: int
+    mode_parts: int = 1
 
 
 def ensure_dataset(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
@@ -87,8 +91,11 @@ def check_dims(info: dict, io: PolicyIO, mcfg: ModelConfig, variant: str) -> Non
             )
 
 
-def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tokenizer) -> Input:
-    """The stage's batched dataset for this process (see the module docstring)."""
+def make_input(
+    cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tokenizer, data_parallel: int = 1
+) -> Input:
+    """The stage's batched dataset for this process (see the module docstring); `data_parallel`: the
+    devices a micro-batch is split over (each one-mode part of it is a multiple of their share here)."""
     path = ensure_dataset(cfg, mcfg.vision.image_size)
     io = PolicyIO.from_config(cfg.data)
     check_dims(read_info(path), io, mcfg, cfg.model.variant)
@@ -107,6 +114,14 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
             f"(the text length data.max_len={cfg.data.max_len} leaves)"
         )
     micro = cfg.batch_size // cfg.grad_accumulation
+    local, multiple = micro // jax.process_count(), max(1, data_parallel // jax.process_count())
+    parts = micro_steps(cfg) // cfg.grad_accumulation
+    if parts > 1:  # the FLOP count: the action part is shorter
+        try:
+            n_r, n_a = mode_split(local, cfg.data.reasoning_share, multiple)
+        except ValueError as e:
+            raise ConfigError(f"data.action_text_len={cfg.data.action_text_len}: {e}") from None
+        text_len = round((n_r * text_len + n_a * cfg.data.action_text_len) / local)
     samples = SampleConfig(
         mcfg.action_horizon,
         image_size=mcfg.vision.image_size,
@@ -115,17 +130,15 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
         ablation=Ablation.from_config(cfg.data),
     )
     pcfg = PipelineConfig(
-        batch_size=micro // jax.process_count(),
+        batch_size=local,
         samples=samples,
         seed=cfg.seed,
         num_workers=cfg.data.num_workers,
         episode_cache=cfg.data.episode_cache,
         reasoning_weight=cfg.data.reasoning_share if cfg.data.mode_balanced else None,
         action_text_len=cfg.data.action_text_len,
+        batch_multiple=multiple,
     )
-    if cfg.data.action_text_len and cfg.stage == 3:  # the FLOP count: action batches are shorter
-        w = cfg.data.reasoning_share if cfg.data.mode_balanced else 1.0
-        text_len = round(w * text_len + (1 - w) * cfg.data.action_text_len)
     dataset, epoch_size = stage_dataset(
         cfg.stage,
         path,
@@ -134,7 +147,7 @@ def make_input(cfg: ml_collections.ConfigDict, mcfg: ModelConfig, tokenizer: Tok
         corpora=tuple(cfg.data.corpora),
         cache_dir=Path(cfg.data.cache_dir).expanduser() / "corpora",
     )
-    return Input(dataset, path, samples, epoch_size, micro, text_len)
+    return Input(dataset, path, samples, epoch_size, micro, text_len, parts)
 
 
 def write_assets(workdir: Path, cfg, mcfg: ModelConfig, tokenizer: Tokenizer, data: Input) -> None:

@@ -4,7 +4,8 @@ Overrides: `--config.num_train_steps=200 --config.optimizer.lr.llm=3e-5`. Resume
 readable checkpoint in DIR. SIGTERM/SIGINT save a final checkpoint and exit cleanly. With no
 `--config.data.path`, the built-in MJX suite is generated into `--config.data.cache_dir` on first
 use. `num_train_steps` counts optimiser updates; with `grad_accumulation=k` each update consumes k
-micro-batches of `batch_size / k` samples.
+micro-batches of `batch_size / k` samples (and with `data.action_text_len` each micro-batch comes as two
+one-mode parts, one micro-step each: `train.optimizer.micro_steps`).
 
 `train` reads as the trainer's steps, each a function here or in `train.input`: mesh and checks
 (`validate`), tokenizer and model (`train.model.make_model`), input (`train.input.make_input`), optimiser and
@@ -40,7 +41,7 @@ from train.checkpointing import Checkpointer, CheckpointMismatchError
 from train.input import ConfigError, make_input, write_assets
 from train.metrics_log import MetricsLog
 from train.model import make_model
-from train.optimizer import make_optimizer
+from train.optimizer import make_optimizer, micro_steps
 from train.step import StepConfig, TrainState, make_train_step
 
 __all__ = ["ConfigError", "train", "validate"]
@@ -149,6 +150,7 @@ def make_update(
         ema_decay=cfg.optimizer.ema_decay,
         frozen=tuple(cfg.optimizer.frozen),
         sketch_in_state=bool(cfg.data.sketch_state),
+        mode_parts=micro_steps(cfg) // cfg.grad_accumulation,
     )
     state_sh = jax.tree.map(lambda x: x.sharding, state)
     return jax.jit(
@@ -166,7 +168,7 @@ def make_update(
 class _Rates:
     """Steady-state throughput between two log points (compile time and evals excluded)."""
 
-    micro_batch: int
+    micro_batch: float  # samples per micro-step (the mean over one-mode parts)
     flops_per_sample: float
     suffix_tokens: int
     t: float = dataclasses.field(default_factory=time.perf_counter)
@@ -186,9 +188,24 @@ class _Rates:
         }
 
 
-# Logged metrics are means over the micro-steps since the last log point, not the last step's: with
-# `data.action_text_len` the batches alternate between the modes, and a single step would show one.
+# Logged metrics are means over the micro-steps since the last log point, not the last step's, kept per
+# one-mode part: with `data.action_text_len` the micro-steps alternate between a reasoning and an action
+# part, and `_combine_parts` reports each loss from the part that has it.
 _add_metrics = jax.jit(lambda a, b: jax.tree.map(jnp.add, a, b))
+TEXT_METRICS = ("text_loss", "token_accuracy", "text_tokens")
+ACTION_METRICS = ("action_loss", "action_elements")
+
+
+def _combine_parts(parts: list[dict[str, float]]) -> dict[str, float]:
+    """One part: its means. A reasoning and an action part: the text metrics of the first, the action
+    metrics of the second, `loss` their sum (what the update minimises), the rest (gate, norms) averaged."""
+    if len(parts) == 1:
+        return parts[0]
+    reasoning, action = parts
+    out = {k: (reasoning[k] + action[k]) / 2 for k in reasoning}
+    out.update({k: reasoning[k] for k in TEXT_METRICS} | {k: action[k] for k in ACTION_METRICS})
+    out["loss"] = reasoning["loss"] + action["loss"]
+    return out
 
 
 def loop(
@@ -209,15 +226,17 @@ def loop(
     """Micro-steps from the state's step to `total_micro`: log every `log_every` (means over the steps
     since the last log point), evaluate every `eval_every`, checkpoint every `checkpoint_every` and at
     the end or on `stop`; returns the last logged metrics."""
-    accum, rng = cfg.grad_accumulation, jax.random.key(cfg.seed + 1)
+    accum, rng = micro_steps(cfg), jax.random.key(cfg.seed + 1)
+    parts = accum // cfg.grad_accumulation  # micro-step i is one-mode part i % parts (reasoning first)
     start = int(state.step)
     last: dict = {}
-    window, n_window = None, 0  # metrics summed on the device since the last log point
+    windows, counts = [None] * parts, [0] * parts  # metrics summed on the device since the last log point
     bar = None  # starts after the first step, so that compilation is not counted as a step
     try:
         for i in range(start, total_micro):
             state, m = update(state, device_put(next(data_iter), mesh), rng)
-            window, n_window = (m if window is None else _add_metrics(window, m)), n_window + 1
+            p = i % parts
+            windows[p], counts[p] = m if windows[p] is None else _add_metrics(windows[p], m), counts[p] + 1
             rates.n += 1
             done = i + 1
             if bar is None:
@@ -228,15 +247,16 @@ def loop(
             else:
                 bar.update(1)
             if done % cfg.log_every == 0 or done == total_micro:
-                m = {k: float(v) / n_window for k, v in jax.device_get(window).items()}
+                sums = [(jax.device_get(w), n) for w, n in zip(windows, counts) if n]
+                text_tokens = sum(float(w["text_tokens"]) for w, _ in sums) / sum(n for _, n in sums)
                 last = {
                     "step": done,
-                    **m,
-                    **rates.record(m["text_tokens"]),
+                    **_combine_parts([{k: float(v) / n for k, v in w.items()} for w, n in sums]),
+                    **rates.record(text_tokens),
                     **{f"lr/{g}": float(s(done // accum)) for g, s in schedules.items()},
                 }
                 metrics_log.write(done, last)
-                window, n_window = None, 0
+                windows, counts = [None] * parts, [0] * parts
                 bar.set_postfix(loss=f"{last['loss']:.4f}")
             if evaluator is not None and (done % cfg.eval_every == 0 or done == total_micro):
                 scores = evaluator(state.params)
@@ -264,7 +284,7 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
     validate(cfg, mesh)
     tokenizer, model = make_model(cfg)
     mcfg = model.config
-    data = make_input(cfg, mcfg, tokenizer)
+    data = make_input(cfg, mcfg, tokenizer, data_parallel=mesh.shape["data"] * mesh.shape["fsdp"])
     data_iter = iter(data.dataset)
     steps = cfg.num_train_steps
     if cfg.num_epochs > 0:
@@ -279,16 +299,17 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
         log.info("resumed from step %d in %s", at, ckpt.directory)
     write_assets(workdir, cfg, mcfg, tokenizer, data)
     update = make_update(cfg, model, tx, state, mesh)
-    total, at = steps * cfg.grad_accumulation, int(state.step)
+    total, at = steps * micro_steps(cfg), int(state.step)
     if at >= total:
         log.info("%s already holds step %d of %d: nothing to train", workdir, at, total)
     else:
         log.info(
-            "training %s stage %d: steps %d-%d of batch %d (the first step compiles, %s)",
+            "training %s stage %d: micro-steps %d-%d (%d updates of batch %d; the first step compiles, %s)",
             cfg.variant,
             cfg.stage,
             at + 1,
             total,
+            steps,
             cfg.batch_size,
             "about 20 s on 2 CPU cores" if jax.default_backend() == "cpu" else "about a minute",
         )
@@ -299,7 +320,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
 
         evaluator = ClosedLoopEval(cfg, model, tokenizer, data.path)
     metrics_log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=jax.process_index() == 0)
-    rates = _Rates(data.micro_batch, train_flops_per_sample(mcfg, data.text_len), 1 + mcfg.action_horizon)
+    flops = train_flops_per_sample(mcfg, data.text_len)
+    rates = _Rates(data.micro_batch / data.mode_parts, flops, 1 + mcfg.action_horizon)
     try:
         signals = stop_on_signals(stop or threading.Event(), log, "saving a checkpoint and stopping")
         with signals as stop_event:

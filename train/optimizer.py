@@ -4,7 +4,7 @@ Parts ("vision", "llm", "expert"; see `sketcher_jax.models.sketcher.param_group`
 own schedule through `optax.multi_transform`; frozen parts get `optax.set_to_zero()`, which has
 no state, so they carry no Adam moments. Global-norm clipping comes first and measures the trained
 groups only (a frozen group's gradient, were it passed in, must not shrink the others' updates);
-gradient accumulation wraps everything in `optax.MultiSteps`.
+gradient accumulation wraps everything in `optax.MultiSteps` over `micro_steps(cfg)` micro-steps.
 """
 
 from __future__ import annotations
@@ -28,6 +28,13 @@ def make_schedule(peak: float, total_steps: int, warmup_fraction: float, kind: s
             0.0, peak, warmup, max(total_steps, warmup + 1), end_value=0.0
         )
     raise ValueError(f"optimizer.schedule must be 'constant' or 'cosine', got {kind!r}")
+
+
+def micro_steps(cfg: ml_collections.ConfigDict) -> int:
+    """Micro-steps per optimiser update: `grad_accumulation`, twice that when `data.action_text_len` splits
+    every micro-batch into a reasoning and an action part (stage 3 with reasoning; `data.mode_split`)."""
+    split = cfg.stage == 3 and cfg.data.action_text_len > 0 and cfg.data.reasoning
+    return cfg.grad_accumulation * (2 if split else 1)
 
 
 def make_optimizer(
@@ -58,6 +65,6 @@ def make_optimizer(
             return jax.tree.map(lambda group: group not in frozen, param_groups(params))
 
         tx = optax.chain(optax.masked(optax.clip_by_global_norm(o.clip_norm), trained), tx)
-    if cfg.grad_accumulation > 1:
-        tx = optax.MultiSteps(tx, every_k_schedule=cfg.grad_accumulation)
+    if micro_steps(cfg) > 1:
+        tx = optax.MultiSteps(tx, every_k_schedule=micro_steps(cfg))
     return tx, schedules

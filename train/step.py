@@ -11,7 +11,10 @@ Only the trained parameter groups are differentiated: the loss is taken as a fun
 the frozen groups closed over, so no backward pass runs through a frozen tower (stage 3's vision
 tower), and the gradient norms (clipping and the logged `grad_norm`, `grad_norm/<group>`) cover only
 what is trained. Under gradient accumulation (`optax.MultiSteps`) the EMA advances once per applied
-optimiser update, not once per micro-step.
+optimiser update, not once per micro-step. When every micro-batch comes as `mode_parts` one-mode parts
+(`data.action_text_len`: a reasoning and an action batch), each part's loss counts in full: MultiSteps
+averages the parts' gradients, so the step scales each by `mode_parts` and an update follows the sum of the
+two modes' losses, as a mixed batch would (text CE + flow MSE).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class StepConfig:
     frozen: tuple[str, ...] = ()  # parameter groups not trained (the optimiser's `optimizer.frozen`)
     # The (perturbed) sketch's grasp point and goal also in the state (data.sketch_state).
     sketch_in_state: bool = False
+    # One-mode parts per micro-batch (2 with data.action_text_len): each part's loss counts whole.
+    mode_parts: int = 1
 
     def __post_init__(self):
         unknown = set(self.frozen) - set(PARAM_GROUPS)
@@ -62,6 +67,8 @@ class StepConfig:
             )
         if set(self.frozen) >= set(PARAM_GROUPS):
             raise ValueError(f"StepConfig.frozen={self.frozen} freezes every group: nothing to train")
+        if self.mode_parts < 1:
+            raise ValueError(f"StepConfig.mode_parts must be >= 1, got {self.mode_parts}")
 
 
 def augmented_batch(raw: dict, rng: jax.Array, cfg: StepConfig) -> Batch:
@@ -97,7 +104,8 @@ def make_train_step(model: SketcherModel, tx: optax.GradientTransformation, cfg:
             )
 
         def loss_of_trained(parts):
-            return model.loss(assemble(parts, lambda x: x), batch, k_loss, cfg.loss)
+            loss, metrics = model.loss(assemble(parts, lambda x: x), batch, k_loss, cfg.loss)
+            return loss * cfg.mode_parts, metrics
 
         (_, metrics), grads = jax.value_and_grad(loss_of_trained, has_aux=True)(trained)
         updates, opt_state = tx.update(assemble(grads, jnp.zeros_like), state.opt_state, state.params)

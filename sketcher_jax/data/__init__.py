@@ -36,6 +36,7 @@ from sketcher_jax.data.pipeline import (
     make_dataset,
     measure_throughput,
     mode_balanced,
+    mode_split,
 )
 from sketcher_jax.data.samples import (
     Ablation,
@@ -106,6 +107,7 @@ __all__ = [
     "make_dataset",
     "measure_throughput",
     "mode_balanced",
+    "mode_split",
     "policy_norm_stats",
     "normalize",
     "read_info",

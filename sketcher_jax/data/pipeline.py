@@ -214,11 +214,13 @@ class PipelineConfig:
       normalize: normalise state/action with the model-space norm stats (`transforms.policy_norm_stats`).
       shard_index / shard_count: this process's share of the stream (None = jax.process_index/count):
         each mode is sharded before the mix (`mode_balanced`), so every process's stream is balanced.
-      action_text_len: 0, or batches of one mode each, where action batches carry only this many text
-        tokens (`TrimText`; the prompt and gate of an action sample are ~40 tokens of a text length
-        sized for the reasoning, so the rest is padding the step would compute on). Reasoning batches
-        keep the full length, so the step compiles for two shapes. The modes then alternate between
-        batches (with weights w, 1 - w over batches) instead of within them.
+      action_text_len: 0, or every batch split by mode (`mode_split`) into a reasoning part (about w x
+        batch_size samples, the full text length) and an action part (the rest, cut to this many text
+        tokens by `TrimText`: the prompt and gate of an action sample are ~40 tokens of a text length
+        sized for the reasoning, so the rest is padding the step would compute on). The parts come as
+        consecutive batches (R, A, R, A, ...), the trainer takes one update over both
+        (`train.optimizer.micro_steps`), and the step compiles for the two shapes.
+      batch_multiple: each part's size is a multiple of this (the devices a batch is split over).
     """
 
     batch_size: int
@@ -234,10 +236,26 @@ class PipelineConfig:
     shard_index: int | None = None
     shard_count: int | None = None
     action_text_len: int = 0
+    batch_multiple: int = 1
 
     def __post_init__(self):
         if self.action_text_len < 0:
             raise ValueError(f"action_text_len must be >= 0, got {self.action_text_len}")
+
+
+def mode_split(batch_size: int, reasoning_weight: float, multiple: int = 1) -> tuple[int, int]:
+    """(reasoning, action) sizes of the two one-mode parts of a batch of `batch_size` samples: the
+    reasoning part is `reasoning_weight` of it rounded to a multiple of `multiple`, and each part holds
+    at least one multiple."""
+    if batch_size % multiple or batch_size < 2 * multiple:
+        raise ValueError(
+            f"a batch of {batch_size} cannot be split into a reasoning and an action part of multiples "
+            f"of {multiple} (the devices it is split over): it needs a multiple of {multiple}, at least "
+            f"{2 * multiple}"
+        )
+    n = multiple * round(reasoning_weight * batch_size / multiple)
+    n = min(max(n, multiple), batch_size - multiple)
+    return n, batch_size - n
 
 
 def make_dataset(
@@ -266,14 +284,18 @@ def make_dataset(
     # Batching the MapDataset (before the iterator) makes each batch a function of its index alone, so
     # the workers of mp_prefetch (which slice the dataset) yield whole batches in order and the stream
     # does not depend on the number of workers or threads.
-    batch = lambda d: d.map(make).batch(config.batch_size, drop_remainder=True)  # noqa: E731
+    batch = lambda d, n=config.batch_size: d.map(make).batch(n, drop_remainder=True)  # noqa: E731
     mix = dict(
         seed=config.seed, reasoning_weight=config.reasoning_weight, shard_index=index, shard_count=count
     )
-    if config.action_text_len:  # one mode per batch; action batches without the text padding
+    if config.action_text_len:  # one-mode parts; the action part without the text padding
         r, a, w = _mode_streams(list(r_refs), list(a_refs), **mix)
-        a = batch(a).map(TrimText(config.action_text_len))
-        ds = a if r is None else grain.MapDataset.mix([batch(r), a], weights=[w, 1.0 - w])
+        trim = TrimText(config.action_text_len)
+        if r is None:
+            ds = batch(a).map(trim)
+        else:  # equal weights: grain's mix interleaves R, A, R, A, ...
+            n_r, n_a = mode_split(config.batch_size, w, config.batch_multiple)
+            ds = grain.MapDataset.mix([batch(r, n_r), batch(a, n_a).map(trim)], weights=[1, 1])
     else:
         ds = batch(mode_balanced(list(r_refs), list(a_refs), **mix))
     read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch_buffer)

@@ -15,6 +15,7 @@ from sketcher_jax.data import (
     make_dataset,
     measure_throughput,
     mode_balanced,
+    mode_split,
     write_dataset,
 )
 from sketcher_jax.sharding import make_mesh
@@ -92,16 +93,17 @@ def test_batches_and_determinism(dataset, sequences, config):
     )
 
 
-def test_action_text_len_gives_one_mode_per_batch_and_cuts_only_padding(dataset, sequences, config):
-    """data.action_text_len: every batch holds one mode; action batches keep the first K text tokens
-    (all of their valid ones) and reasoning batches the full length; the modes alternate by weight."""
+def test_action_text_len_splits_every_batch_by_mode_and_cuts_only_padding(dataset, sequences, config):
+    """data.action_text_len: every batch comes as a reasoning part (`mode_split`: w of it, the full text
+    length) followed by an action part (the rest, the first K text tokens: all of their valid ones)."""
     K = 64
     trimmed = take(iter(make_dataset(dataset, sequences, dataclasses.replace(config, action_text_len=K))), 8)
-    modes = [bool(b["is_action"][0]) for b in trimmed]
-    assert all((b["is_action"] == m).all() for b, m in zip(trimmed, modes))
-    assert modes.count(True) == modes.count(False) == 4  # w = 0.5 over batches
-    for b, is_action in zip(trimmed, modes):
-        assert b["tokens"].shape == (4, K if is_action else 320)
+    n_r, n_a = mode_split(config.batch_size, config.reasoning_weight)
+    assert (n_r, n_a) == (2, 2)
+    for i, b in enumerate(trimmed):  # R, A, R, A, ...
+        is_action = i % 2 == 1
+        assert (b["is_action"] == is_action).all()
+        assert b["tokens"].shape == ((n_a, K) if is_action else (n_r, 320))
         assert all(b[k].shape == b["tokens"].shape for k in ("input_mask", "ar_mask", "loss_mask"))
     # only padding goes: in the mixed full-length stream, action rows hold nothing past K
     mixed = next(iter(make_dataset(dataset, sequences, config)))
@@ -123,6 +125,16 @@ def test_action_text_len_gives_one_mode_per_batch_and_cuts_only_padding(dataset,
     assert same(take(restored, 5), trimmed[3:])
     with pytest.raises(ValueError, match="action_text_len"):
         dataclasses.replace(config, action_text_len=-1)
+
+
+def test_mode_split_rounds_the_share_to_whole_device_multiples():
+    assert mode_split(16, 0.1) == (2, 14)
+    assert mode_split(16, 0.25) == (4, 12)
+    assert mode_split(16, 0.1, multiple=8) == (8, 8)  # each part at least one multiple
+    assert mode_split(32, 0.25, multiple=8) == (8, 24)
+    assert mode_split(4, 0.99) == (3, 1)
+    with pytest.raises(ValueError, match="a multiple of 8, at least 16"):
+        mode_split(8, 0.5, multiple=8)
 
 
 def test_restore_exact(dataset, sequences, config):

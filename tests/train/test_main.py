@@ -196,11 +196,24 @@ def test_resume_with_ema_turned_on_stops_and_keeps_the_checkpoints(dataset, refe
         ({"data.max_len": 60}, "leaves only 7 text tokens"),
         ({"data.state_dims": 6}, "data.state_dims=6 but the dataset's state has 5 dims"),
         ({"data.reasoning_share": 1.0}, "data.reasoning_share must be in"),
+        ({"data.action_text_len": 64}, "data.action_text_len=64: a batch of 8 cannot be split"),
     ],
 )
 def test_config_errors(dataset, tmp_path, overrides, message):
     with pytest.raises(ValueError, match=message):
         train(config(dataset, **overrides), tmp_path)
+
+
+def test_action_text_len_takes_one_update_over_a_reasoning_and_an_action_part(dataset, tmp_path):
+    """data.action_text_len: every update is two micro-steps (a reasoning part, then an action part cut to
+    K text tokens); logged rows count micro-steps and report each loss from the part that has it."""
+    cfg = config(dataset, batch_size=16, num_train_steps=2, log_every=2, **{"data.action_text_len": 64})
+    last = train(cfg, tmp_path)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4] and last["step"] == 4
+    for r in rows:  # 8 reasoning samples' targets, 8 action samples' chunks
+        assert r["text_tokens"] > 8 * 10 and r["action_elements"] > 0 and r["action_loss"] > 0
+        assert r["loss"] > r["text_loss"] + r["action_loss"]  # + the action part's gate CE
 
 
 def test_export_loads_on_any_device_count(reference, tmp_path):

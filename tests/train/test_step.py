@@ -7,6 +7,7 @@ import jax
 import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from configs import stage3
@@ -15,7 +16,7 @@ from sketcher_jax.model_inputs import model_batch
 from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.text import SequenceBuilder, Tokenizer
 from tests.data import _synthetic as synthetic
-from train.optimizer import make_optimizer
+from train.optimizer import make_optimizer, micro_steps
 from train.step import StepConfig, TrainState, augmented_batch, init_state, make_train_step
 
 B, L = 4, 200
@@ -111,6 +112,46 @@ def test_action_batch_without_text_padding_has_the_same_loss_and_gradient(model)
         np.testing.assert_allclose(float(cut_m[k]), float(full_m[k]), rtol=1e-5, atol=1e-7)
     for a, b in zip(jax.tree.leaves(cut_g), jax.tree.leaves(full_g)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+
+
+def test_a_reasoning_and_an_action_part_make_one_update_of_both_losses(model):
+    """data.action_text_len: a micro-batch comes as a reasoning part and a trimmed action part, one
+    micro-step each (`micro_steps` = 2 for MultiSteps), each loss scaled by `mode_parts`, so the applied
+    update follows grad(L_R) + grad(L_A), the gradient of a mixed batch's two terms (SGD at LR 1 here)."""
+    from sketcher_jax.data import TrimText
+
+    cfg = stage3.get_config("tiny")
+    cfg.data.action_text_len = 48
+    assert micro_steps(cfg) == 2
+    params = model.init(jax.random.key(0))
+    assert isinstance(make_optimizer(cfg, total_steps=10)[0].init(params), optax.MultiStepsState)
+    cfg.data.reasoning = False
+    assert micro_steps(cfg) == 1  # the pi0-style baseline has no reasoning part
+    cfg.data.reasoning, cfg.grad_accumulation = True, 2
+    assert micro_steps(cfg) == 4
+    tx = optax.MultiSteps(optax.sgd(1.0), every_k_schedule=2)
+    step_cfg = StepConfig(perturb=False, mode_parts=2)
+    step = jax.jit(make_train_step(model, tx, step_cfg))
+    raw = raw_batch(model)
+    parts = [{k: v[raw["is_action"] == a] for k, v in raw.items()} for a in (False, True)]
+    parts[1] = TrimText(48).map(parts[1])
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+    grads = []
+    for part in parts:
+        _, k_loss = jax.random.split(jax.random.fold_in(jax.random.key(1), state.step))
+        loss = lambda p, part=part, k=k_loss: model.loss(p, augmented_batch(part, k, step_cfg), k)[0]  # noqa: E731
+        grads.append(jax.grad(loss)(params))
+        state, _ = step(state, part, jax.random.key(1))
+    want = jax.tree.map(lambda p, a, b: p - (a + b), params, *grads)
+    moved = [
+        (np.asarray(a - p), np.asarray(b - p))
+        for a, b, p in zip(*map(jax.tree.leaves, (state.params, want, params)))
+    ]
+    scale = max(np.abs(expected).max() for _, expected in moved)  # float32 rounding: relative to it
+    for got, expected in moved:
+        np.testing.assert_allclose(got, expected, rtol=1e-3, atol=1e-4 * scale)
+    assert max(float(jnp.abs(a).max()) for a in jax.tree.leaves(grads[0])) > 0
+    assert max(float(jnp.abs(a).max()) for a in jax.tree.leaves(grads[1])) > 0
 
 
 # -- frozen groups and gradient accumulation -------------------------------------------------------------
