@@ -29,7 +29,7 @@ from sketcher_jax.data import (
 )
 from sketcher_jax.models import ModelConfig
 from sketcher_jax.text import SequenceBuilder, Tokenizer
-from train.optimizer import micro_steps
+from train.optimizer import mode_parts
 
 
 class ConfigError(ValueError):
@@ -115,7 +115,7 @@ def make_input(
         )
     micro = cfg.batch_size // cfg.grad_accumulation
     local, multiple = micro // jax.process_count(), max(1, data_parallel // jax.process_count())
-    parts = micro_steps(cfg) // cfg.grad_accumulation
+    parts = mode_parts(cfg)
     if parts > 1:  # the FLOP count: the action part is shorter
         try:
             n_r, n_a = mode_split(local, cfg.data.reasoning_share, multiple)

@@ -41,7 +41,7 @@ from train.checkpointing import Checkpointer, CheckpointMismatchError
 from train.input import ConfigError, make_input, write_assets
 from train.metrics_log import MetricsLog
 from train.model import make_model
-from train.optimizer import make_optimizer, micro_steps
+from train.optimizer import make_optimizer, micro_steps, mode_parts
 from train.step import StepConfig, TrainState, make_train_step
 
 __all__ = ["ConfigError", "train", "validate"]
@@ -150,7 +150,7 @@ def make_update(
         ema_decay=cfg.optimizer.ema_decay,
         frozen=tuple(cfg.optimizer.frozen),
         sketch_in_state=bool(cfg.data.sketch_state),
-        mode_parts=micro_steps(cfg) // cfg.grad_accumulation,
+        mode_parts=mode_parts(cfg),
     )
     state_sh = jax.tree.map(lambda x: x.sharding, state)
     return jax.jit(
@@ -227,7 +227,7 @@ def loop(
     since the last log point), evaluate every `eval_every`, checkpoint every `checkpoint_every` and at
     the end or on `stop`; returns the last logged metrics."""
     accum, rng = micro_steps(cfg), jax.random.key(cfg.seed + 1)
-    parts = accum // cfg.grad_accumulation  # micro-step i is one-mode part i % parts (reasoning first)
+    parts = mode_parts(cfg)  # micro-step i is one-mode part i % parts (reasoning first)
     start = int(state.step)
     last: dict = {}
     windows, counts = [None] * parts, [0] * parts  # metrics summed on the device since the last log point

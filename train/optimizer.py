@@ -30,11 +30,15 @@ def make_schedule(peak: float, total_steps: int, warmup_fraction: float, kind: s
     raise ValueError(f"optimizer.schedule must be 'constant' or 'cosine', got {kind!r}")
 
 
+def mode_parts(cfg: ml_collections.ConfigDict) -> int:
+    """One-mode parts per micro-batch: 2 when `data.action_text_len` splits it into a reasoning and an
+    action part (stage 3 with reasoning; `data.mode_split`), else 1."""
+    return 2 if cfg.stage == 3 and cfg.data.action_text_len > 0 and cfg.data.reasoning else 1
+
+
 def micro_steps(cfg: ml_collections.ConfigDict) -> int:
-    """Micro-steps per optimiser update: `grad_accumulation`, twice that when `data.action_text_len` splits
-    every micro-batch into a reasoning and an action part (stage 3 with reasoning; `data.mode_split`)."""
-    split = cfg.stage == 3 and cfg.data.action_text_len > 0 and cfg.data.reasoning
-    return cfg.grad_accumulation * (2 if split else 1)
+    """Micro-steps per optimiser update: `grad_accumulation` x `mode_parts` (one micro-step per part)."""
+    return cfg.grad_accumulation * mode_parts(cfg)
 
 
 def make_optimizer(
