@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# The CPU learning run of issue 14 (2 cores, about an hour of training): `mini` on place_a2b_left, all
+# four stages in a row, then closed loop on 64 held-out layouts with the model's own sketches and with
+# ground-truth ones, the open-loop diagnostics and stage 1's grounding report.
+#   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7)
+#   stage 0   the vision tower pre-trained to locate the named block and the sketch's points
+#   stage 1   grounding / pointing / planning questions answered in text, on the frozen stage-0 tower
+#   stage 3   reasoning part + action part in every update (data.action_text_len), from stage 1's export
+# Every phase leaves a marker in $W and is skipped when rerun (train.main resumes from its checkpoint),
+# so an interrupted run goes on where it stopped; each phase logs to $W/<phase>.log. Results:
+# $W/report.txt (benchmarks/RESULTS.md, session 12).
+#   bash benchmarks/cpu_a2b.sh                         (W=runs/cpu_a2b, about 110 min on 2 cores)
+#   EPISODES=8 PT_HELD_OUT=2 PT_STEPS=4 S1_STEPS=2 STEPS=2 ENVS=2 W=/tmp/smoke bash benchmarks/cpu_a2b.sh   (smoke)
+set -euo pipefail
+W=${W:-runs/cpu_a2b} EPISODES=${EPISODES:-2000} PT_STEPS=${PT_STEPS:-2000} S1_STEPS=${S1_STEPS:-2000}
+STEPS=${STEPS:-2000} SHARE=${SHARE:-0.2} ENVS=${ENVS:-64} PY=${PY:-python}
+mkdir -p "$W"
+phase() { [ -f "$W/$1.done" ] && echo "$1: done before, skipped" && return 1; echo "[$(date +%T)] $1"; }
+fin() { touch "$W/$1.done"; }
+
+if phase data; then
+  $PY -m mjx_envs.generate --task place_a2b_left --episodes "$EPISODES" --image-size 64 --out "$W/train" \
+    --action-noise 0.03 --no-progress --overwrite
+  $PY -m mjx_envs.generate --task place_a2b_left --episodes 32 --seed 7 --image-size 64 --out "$W/heldout" \
+    --no-progress --overwrite
+  fin data
+fi
+if phase stage0; then
+  $PY -m train.pretrain_vision --config configs/stage1.py:mini --data "$W/train" --out "$W/stage0" \
+    --steps "$PT_STEPS" --batch 32 --held_out "${PT_HELD_OUT:-30}" > "$W/stage0.log" 2>&1 || { tail -n 20 "$W/stage0.log"; exit 1; }
+  tail -n 1 "$W/stage0.log"
+  fin stage0
+fi
+train() {  # $1 = run, $2 = stage, rest = overrides; frozen stage-0 tower in both stages
+  $PY -m train.main --config "configs/stage$2.py:mini" --workdir "$W/$1" --config.data.path="$W/train" \
+    --config.optimizer.frozen="('vision',)" --config.log_every=50 --config.checkpoint_every=200 \
+    --config.tensorboard=False "${@:3}" > "$W/$1.log" 2>&1 || { tail -n 20 "$W/$1.log"; exit 1; }
+  grep '^final:' "$W/$1.log"
+  $PY -m train.export --workdir "$W/$1" --out "$W/$1/export" --overwrite
+}
+if phase stage1; then
+  train stage1 1 --config.init_from="$W/stage0" --config.num_train_steps="$S1_STEPS" --config.batch_size=16 \
+    --config.data.max_len=320
+  fin stage1
+fi
+if phase stage3; then
+  train stage3 3 --config.init_from="$W/stage1/export" --config.num_train_steps="$STEPS" \
+    --config.data.tasks="('place_a2b_left',)" --config.data.reasoning_share="$SHARE" --config.data.max_len=528 \
+    --config.data.sketch_state=True --config.augment.point_radius=1.0 --config.data.action_text_len=64
+  fin stage3
+fi
+ev() {  # $1 = row, rest = evaluate options; the same 64 held-out layouts (--seed 1000) for every row
+  phase "eval_$1" || return 0
+  $PY -m mjx_envs.evaluate --task place_a2b_left --policy "$W/stage3/export" --num-envs "$ENVS" --chunk 16 \
+    --seed 1000 --no-progress --out "$W/eval_$1.json" "${@:2}" | tail -n 2
+  fin "eval_$1"
+}
+ev own
+ev gt --hitl gt
+if phase report; then
+  $PY - "$W" <<'EOF' | tee "$W/report.txt"
+import json, sys
+from sketcher_jax.agent import Policy, format_grounding, format_report, grounding_report, open_loop_report
+w = sys.argv[1]
+for row in ("own", "gt"):
+    m = json.load(open(f"{w}/eval_{row}.json"))
+    print(row, {k: m.get(k) for k in ("success_rate", "success_ci95", "num_envs", "failures", "parse_failure_rate")})
+print("stage 1", format_grounding(grounding_report(Policy.load(f"{w}/stage1/export"), f"{w}/heldout", num_samples=48)))
+print(format_report(open_loop_report(Policy.load(f"{w}/stage3/export"), f"{w}/heldout", num_samples=64, seed=0)))
+EOF
+  fin report
+fi
