@@ -1,19 +1,21 @@
 #!/usr/bin/env bash
-# The CPU learning run of issue 14 (2 cores, about an hour of training): `mini` on place_a2b_left, all
-# four stages in a row, then closed loop on 64 held-out layouts with the model's own sketches and with
-# ground-truth ones, the open-loop diagnostics and stage 1's grounding report.
+# The CPU learning run of issue 14: `mini` on place_a2b_left, stages 0, 1 and 3 in a row, then closed
+# loop on 64 held-out layouts with the model's own sketches and with ground-truth ones, the open-loop
+# diagnostics and stage 1's grounding report.
 #   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7)
 #   stage 0   the vision tower pre-trained to locate the named block and the sketch's points
 #   stage 1   grounding / pointing / planning questions answered in text, on the frozen stage-0 tower
 #   stage 3   reasoning part + action part in every update (data.action_text_len), from stage 1's export
 # Every phase leaves a marker in $W and is skipped when rerun (train.main resumes from its checkpoint),
 # so an interrupted run goes on where it stopped; each phase logs to $W/<phase>.log. Results:
-# $W/report.txt (benchmarks/RESULTS.md, session 12).
-#   bash benchmarks/cpu_a2b.sh                         (W=runs/cpu_a2b, about 110 min on 2 cores)
+# $W/report.txt. The defaults are the best CPU pipeline so far (benchmarks/RESULTS.md, sessions 11-12:
+# 28/64 with ground-truth sketches, 1/64 with its own; more layouts did worse in this step budget).
+#   bash benchmarks/cpu_a2b.sh          (W=runs/cpu_a2b; on 2 cores: data 5 min, stage 0 7, stage 1 32-50,
+#                                        stage 3 44, closed loop and report 15)
 #   EPISODES=8 PT_HELD_OUT=2 PT_STEPS=4 S1_STEPS=2 STEPS=2 ENVS=2 W=/tmp/smoke bash benchmarks/cpu_a2b.sh   (smoke)
 set -euo pipefail
-W=${W:-runs/cpu_a2b} EPISODES=${EPISODES:-2000} PT_STEPS=${PT_STEPS:-2000} S1_STEPS=${S1_STEPS:-2000}
-STEPS=${STEPS:-2000} SHARE=${SHARE:-0.2} ENVS=${ENVS:-64} PY=${PY:-python}
+W=${W:-runs/cpu_a2b} EPISODES=${EPISODES:-350} PT_STEPS=${PT_STEPS:-2000} S1_STEPS=${S1_STEPS:-3000}
+STEPS=${STEPS:-2500} SHARE=${SHARE:-0.1} ENVS=${ENVS:-64} PY=${PY:-python}
 mkdir -p "$W"
 phase() { [ -f "$W/$1.done" ] && echo "$1: done before, skipped" && return 1; echo "[$(date +%T)] $1"; }
 fin() { touch "$W/$1.done"; }
