@@ -1,21 +1,26 @@
 #!/usr/bin/env bash
-# The CPU learning run of issue 14: `mini` on place_a2b_left, stages 0, 1 and 3 in a row, then closed
+# The CPU learning run of issue 14: `mini` on place_a2b_left, stages 0, 1, (2) and 3 in a row, then closed
 # loop on 64 held-out layouts with the model's own sketches and with ground-truth ones, the open-loop
 # diagnostics and stage 1's grounding report.
 #   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7)
 #   stage 0   the vision tower pre-trained to locate the named block and the sketch's points
 #   stage 1   grounding / pointing / planning questions answered in text, on the frozen stage-0 tower
-#   stage 3   reasoning part + action part in every update (data.action_text_len), from stage 1's export
+#   stage 2   (S2_STEPS > 0) the reasoning-to-sketch samples alone, on S2_DATA (default: the training
+#             episodes; more layouts than stage 3 uses), tower and action expert frozen
+#   stage 3   reasoning part + action part in every update (data.action_text_len), from the last export;
+#             S3_LLM_LR sets the LLM's rate (after stage 2: 1e-4 keeps its sketches, RESULTS session 13)
 # Every phase leaves a marker in $W and is skipped when rerun (train.main resumes from its checkpoint),
 # so an interrupted run goes on where it stopped; each phase logs to $W/<phase>.log. Results:
 # $W/report.txt. The defaults are the best CPU pipeline so far (benchmarks/RESULTS.md, sessions 11-12:
 # 28/64 with ground-truth sketches, 1/64 with its own; more layouts did worse in this step budget).
 #   bash benchmarks/cpu_a2b.sh          (W=runs/cpu_a2b; on 2 cores: data 5 min, stage 0 7, stage 1 32-50,
 #                                        stage 3 44, closed loop and report 15)
-#   EPISODES=8 PT_HELD_OUT=2 PT_STEPS=4 S1_STEPS=2 STEPS=2 ENVS=2 W=/tmp/smoke bash benchmarks/cpu_a2b.sh   (smoke)
+#   S2_STEPS=1200 S2_DATA=runs/a2bl_tr2k S3_LLM_LR=1e-4 bash benchmarks/cpu_a2b.sh   (session 13: + stage 2
+#                                        on 1,981 layouts, 49 min; stage 3 then 30)
+#   EPISODES=8 PT_HELD_OUT=2 PT_STEPS=4 S1_STEPS=2 S2_STEPS=2 STEPS=2 ENVS=2 W=/tmp/smoke bash benchmarks/cpu_a2b.sh   (smoke)
 set -euo pipefail
 W=${W:-runs/cpu_a2b} EPISODES=${EPISODES:-350} PT_STEPS=${PT_STEPS:-2000} S1_STEPS=${S1_STEPS:-3000}
-STEPS=${STEPS:-2500} SHARE=${SHARE:-0.1} ENVS=${ENVS:-64} PY=${PY:-python}
+STEPS=${STEPS:-2500} SHARE=${SHARE:-0.1} ENVS=${ENVS:-64} PY=${PY:-python} S2_STEPS=${S2_STEPS:-0}
 mkdir -p "$W"
 phase() { [ -f "$W/$1.done" ] && echo "$1: done before, skipped" && return 1; echo "[$(date +%T)] $1"; }
 fin() { touch "$W/$1.done"; }
@@ -45,8 +50,19 @@ if phase stage1; then
     --config.data.max_len=320
   fin stage1
 fi
+INIT=$W/stage1/export
+if (( S2_STEPS > 0 )); then
+  if phase stage2; then
+    train stage2 2 --config.init_from="$INIT" --config.num_train_steps="$S2_STEPS" \
+      --config.data.path="${S2_DATA:-$W/train}" --config.optimizer.frozen="('vision', 'expert')" \
+      --config.data.tasks="('place_a2b_left',)" --config.data.max_len=528
+    fin stage2
+  fi
+  INIT=$W/stage2/export
+fi
+S3_LR=(); [ -n "${S3_LLM_LR:-}" ] && S3_LR=(--config.optimizer.lr.llm="$S3_LLM_LR")
 if phase stage3; then
-  train stage3 3 --config.init_from="$W/stage1/export" --config.num_train_steps="$STEPS" \
+  train stage3 3 --config.init_from="$INIT" --config.num_train_steps="$STEPS" "${S3_LR[@]}" \
     --config.data.tasks="('place_a2b_left',)" --config.data.reasoning_share="$SHARE" --config.data.max_len=528 \
     --config.data.sketch_state=True --config.augment.point_radius=1.0 --config.data.action_text_len=64
   fin stage3
