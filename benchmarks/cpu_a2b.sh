@@ -38,7 +38,8 @@ if phase stage0; then
   tail -n 1 "$W/stage0.log"
   fin stage0
 fi
-train() {  # $1 = run, $2 = stage, rest = overrides; the stage-0 tower frozen in every stage
+train() {  # $1 = run, $2 = stage, rest = overrides (a key given again there wins: stage 2 sets its own
+           # data.path and optimizer.frozen); by default the training episodes, the stage-0 tower frozen
   $PY -m train.main --config "configs/stage$2.py:mini" --workdir "$W/$1" --config.data.path="$W/train" \
     --config.optimizer.frozen="('vision',)" --config.log_every=50 --config.checkpoint_every=200 \
     --config.tensorboard=False "${@:3}" > "$W/$1.log" 2>&1 || { tail -n 20 "$W/$1.log"; exit 1; }
