@@ -199,6 +199,10 @@ _SPATIAL_IN_PLACE = (  # rotations: the object turns where it stands (star on th
     "I box the {target} ({region} of the image) and mark its grasp point; its goal is the same spot, so the "
     "star and the arrow collapse onto that point, and the curved arrow shows the quarter turn {way}.",
 )
+_REFERENCE = (  # the sketch's second box: the object the goal is placed against (Task.reference)
+    " A second box outlines the {ref}, which the goal is placed against.",
+    " The {ref}, which fixes the goal, gets a box of its own.",
+)
 _ROTATION = (
     " The rotation arrow says to turn it 90 degrees {way} as seen from above.",
     " The curved arrow at the grasp point marks the quarter turn {way}.",
@@ -240,6 +244,8 @@ def _reasoning(env, tvars, k: int, texts: Sequence[str], instruction: str, gt: d
     if rot and np.allclose(gt["point"], gt["star"], atol=1.0):
         return temporal, pick(_SPATIAL_IN_PLACE).format(target=target, region=region, way=way)
     spatial = pick(_SPATIAL).format(target=target, region=region, goal=_goal_phrase(env, tvars, k))
+    if int(gt.get("ref", -1)) >= 0:
+        spatial += pick(_REFERENCE).format(ref=objects[int(gt["ref"])].label)
     if rot:
         spatial += pick(_ROTATION).format(way=way)
     return temporal, spatial
@@ -278,13 +284,15 @@ class GenerationStats:
 
 def _integer_pixels(gt: dict) -> dict:
     """GT sketch arrays on integer pixels (the sketch is a text target: short numbers, as annotate's):
-    the box grows outwards to whole pixels, points round, and the arrow keeps its ends on the points."""
-    g = dict(gt)
-    x1, y1, x2, y2 = (float(v) for v in np.asarray(gt["bbox"]))
-    g["bbox"] = np.array(
-        [np.floor(x1), np.floor(y1), max(np.ceil(x2), np.floor(x1) + 1), max(np.ceil(y2), np.floor(y1) + 1)],
-        np.float32,
-    )
+    boxes grow outwards to whole pixels, points round, and the arrow keeps its ends on the points."""
+
+    def whole(box) -> np.ndarray:
+        lo = np.floor(np.asarray(box[:2], np.float32))
+        return np.concatenate([lo, np.maximum(np.ceil(np.asarray(box[2:], np.float32)), lo + 1)])
+
+    g = dict(gt, bbox=whole(gt["bbox"]))
+    if "ref_bbox" in gt:
+        g["ref_bbox"] = whole(gt["ref_bbox"])
     g["point"], g["star"] = np.round(np.asarray(gt["point"])), np.round(np.asarray(gt["star"]))
     g["arrow"] = np.concatenate([g["point"], g["star"]])
     return g

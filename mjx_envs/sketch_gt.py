@@ -1,7 +1,10 @@
 """Ground-truth Visual Sketch of the current subtask, from geometry projected into the ego camera.
 
 For subtask k ("move object o to goal g, turning it by dyaw"):
-  bbox        image box of o's 8 projected box corners
+  bbox        image box of o's 8 projected box corners; then, for tasks whose goal is defined against
+              another object (`Task.reference`: "left of the red block", "on the red block"), that
+              object's box as the sketch's second box, so that the goal star can be read off a
+              located object rather than from empty table
   point       grasp keypoint: o's projected centre
   star_point  o's goal centre, projected
   arrow       point -> star_point
@@ -31,7 +34,8 @@ def ego_camera(env, data) -> cam.Camera:
 
 def gt_arrays(env, state) -> dict[str, jax.Array]:
     """Per-env ground truth: subtask int32[], bbox f32[4], point f32[2], star f32[2], arrow f32[4],
-    rotation int32[] (+1 ccw, -1 cw, 0 none) and visible bool[] (all projected points in front)."""
+    rotation int32[] (+1 ccw, -1 cw, 0 none), visible bool[] (all projected points in front), and the
+    reference object ref int32[] (-1 for none) with its box ref_bbox f32[4] (zeros for none)."""
     task, d = env.task, state.data
     k = env.current_subtask(state.info)
     obj, goal, _ = task.goal(env, d, state.info["task"], k)
@@ -39,6 +43,9 @@ def gt_arrays(env, state) -> dict[str, jax.Array]:
     centre = env.obj_pos(d)[obj]
     half = jnp.asarray(env.obj_size)[obj]
     bbox = cam.project_box(centre, half, env.obj_mat(d)[obj], camera)
+    ref = task.reference(env, d, state.info["task"], k)
+    has_ref, r = ref >= 0, jnp.maximum(ref, 0)
+    ref_bbox = cam.project_box(env.obj_pos(d)[r], jnp.asarray(env.obj_size)[r], env.obj_mat(d)[r], camera)
     uv, depth = cam.project(jnp.stack([centre, goal]), camera)
     rot = task.rotation(state.info["task"], k)
     return {
@@ -49,6 +56,8 @@ def gt_arrays(env, state) -> dict[str, jax.Array]:
         "arrow": jnp.concatenate([uv[0], uv[1]]),
         "rotation": jnp.asarray(rot, jnp.int32),
         "visible": jnp.all(depth > 0),
+        "ref": ref,
+        "ref_bbox": jnp.where(has_ref, ref_bbox, 0.0),
     }
 
 
@@ -58,8 +67,11 @@ def to_sketch(env, gt: dict, clip: bool = True) -> Sketch:
     rotations = ()
     if int(g["rotation"]) != 0:
         rotations = (Rotation("z", "ccw" if int(g["rotation"]) > 0 else "cw", tuple(g["point"])),)
+    boxes = (tuple(g["bbox"]),)
+    if int(g.get("ref", -1)) >= 0:
+        boxes += (tuple(g["ref_bbox"]),)
     sketch = Sketch(
-        boxes=(tuple(g["bbox"]),),
+        boxes=boxes,
         points=(tuple(g["point"]),),
         star_points=(tuple(g["star"]),),
         arrows=(tuple(g["arrow"]),),

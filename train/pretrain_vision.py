@@ -12,10 +12,12 @@ the trained tower and every other group exactly `train.main`'s fresh init, for `
 Targets come from the dataset's annotations: for each subtask whose sketch has a box and whose text names
 an object ("... the red block ..."), the frames from its keyframe until the object can have moved
 (`frames` steps, at most the subtask's end) with the box centre as the target. The query is the object's
-two-word label ("red block"), from a vocabulary built from the data. With `sketch=True` the same frames
-are also drawn with the subtask's sketch exactly as stage 3 draws the model's sketch image, and asked for
-the named object again (the drawn lines must not hide it) and for the sketch's own primitives: the box
-("sketch box") and the goal star ("sketch goal"), with no colour word. A frozen tower that has never seen
+two-word label ("red block"), from a vocabulary built from the data. A sketch's second box (the object the
+goal is placed against, named second: "... left of the yellow block") is a second query on the same frames.
+With `sketch=True` the same frames are also drawn with the subtask's sketch exactly as stage 3 draws the
+model's sketch image, and asked for the named objects again (the drawn lines must not hide them) and for
+the sketch's own primitives: the (first) box ("sketch box") and the goal star ("sketch goal"), with no
+colour word. A frozen tower that has never seen
 a drawn sketch cannot show the action expert where it points (the sketch swap moved the chunk by 2-6 mm
 in GPU call 3, benchmarks/RESULTS.md); this gives the sketch image an image pathway of its own.
 
@@ -110,19 +112,22 @@ def grounding_frames(
             continue
         H, W = ep.base_rgb.shape[1:3]
         for sub in ep.annotation.subtasks:
-            match = _LABEL.search(sub.text)
             try:
                 sk = rescale(parse(sub.sketch), image_size / W, image_size / H)
             except SketchError:
                 continue
-            if match is None or not sk.boxes:
+            # the objects the text names, in order, with the sketch's boxes (moved object, then reference)
+            named = [
+                (m, ((x1 + x2) / 2, (y1 + y2) / 2))
+                for m, (x1, y1, x2, y2) in zip(_LABEL.findall(sub.text), sk.boxes)
+            ]
+            if not named:
                 continue
-            x1, y1, x2, y2 = sk.boxes[0]
-            centre = ((x1 + x2) / 2, (y1 + y2) / 2)
+            centre = named[0][1]
             k = sub.keyframe_step
             plain = np.stack([resize(ep.base_rgb[t], image_size) for t in range(k, min(k + frames, sub.end))])
-            for img in plain:  # the object rests until the grasp
-                rows.append((len(images), match.group(1), centre, e, False))
+            for img in plain:  # the objects rest until the grasp
+                rows += [(len(images), name, c, e, False) for name, c in named]
                 images.append(img)
             if not sketch:
                 continue
@@ -133,7 +138,7 @@ def grounding_frames(
             pad = np.concatenate([plain, np.repeat(plain[-1:], frames - len(plain), 0)])  # one jit shape
             for img in np.asarray(_draw(pad, arrays))[: len(plain)]:
                 i = len(images)
-                rows += [(i, match.group(1), centre, e, True), (i, SKETCH_BOX, centre, e, True)]
+                rows += [(i, name, c, e, True) for name, c in named] + [(i, SKETCH_BOX, centre, e, True)]
                 rows += [(i, SKETCH_GOAL, tuple(sk.star_points[0]), e, True)] if sk.star_points else []
                 images.append(img)
     if not rows:

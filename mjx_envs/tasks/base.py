@@ -73,6 +73,11 @@ class Task(abc.ABC):
     def goal(self, env, data, tvars, k) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(object id int32[], goal centre f32[3], yaw change f32[]) of subtask `k` (int32[])."""
 
+    def reference(self, env, data, tvars, k) -> jax.Array:
+        """int32[]: the object subtask k's goal is defined against ("left of the red block", "on the red
+        block"), whose box the ground-truth sketch draws after the moved object's; -1 for none."""
+        return jnp.full((), -1, jnp.int32)
+
     def rotation(self, tvars, k) -> jax.Array:
         """int32[]: the rotation arrow of subtask k's sketch, +1 ccw / -1 cw about world z, 0 none."""
         return jnp.zeros((), jnp.int32)

@@ -38,6 +38,9 @@ class StackBlocks(Task):
         goal = pos[base] + jnp.array([0.0, 0.0, 1.0]) * (half[base] + half[obj] + PLACE_MARGIN)
         return obj, goal, wrap_quarter(yaw[base] - yaw[obj])
 
+    def reference(self, env, data, tvars, k):
+        return tvars["objs"][k].astype(jnp.int32)
+
     def instruction(self, env, tvars, seed):
         cols = [color_of(env, i) for i in tvars["objs"]]
         return self._PHRASES[seed % len(self._PHRASES)].format(*cols)
@@ -83,6 +86,9 @@ class PlaceA2B(Task):
         pos, half, yaw = env.obj_pos(data), jnp.asarray(env.obj_half), env.obj_yaw(data)
         goal = jnp.stack([pos[b, 0], pos[b, 1] + self.side * GRID_DY, half[a] + PLACE_MARGIN])
         return a, goal, wrap_quarter(yaw[b] - yaw[a])
+
+    def reference(self, env, data, tvars, k):
+        return tvars["objs"][1].astype(jnp.int32)
 
     def instruction(self, env, tvars, seed):
         a, b = (color_of(env, i) for i in tvars["objs"])

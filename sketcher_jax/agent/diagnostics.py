@@ -10,8 +10,9 @@ env (normalisation, padding, chunk offsets). These numbers tell them apart (issu
              as training shows it) and the gate is forced to act.
   reasoning  at reasoning samples, with the memory of the plans before: how often the gate reasons,
              and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
-             rejects), the subtask text's exact-match rate and the sketch's box IoU and point / star
-             errors (px, `data.annotate.compare_sketches`) against the plan's ground truth, and how
+             rejects), the subtask text's exact-match rate, the IoU of the sketch's first box (the
+             object to move) and of its second where the ground truth has one (the object the goal is
+             placed against), point / star errors (px, `data.annotate.compare_sketches`), and how
              many of the decoded sketches are distinct (next to the same share of the ground truth):
              a reasoner that writes a few memorised templates whatever the image shows is ungrounded
              even when its errors look moderate.
@@ -188,6 +189,7 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
     """Gate and greedy-reasoning scores at reasoning samples (see the module docstring)."""
     bor, S = policy.model.config.bor_id, policy.image_size
     reasons, failures, exact, scores, got, truths = [], 0, [], [], [], []
+    boxes: tuple[list, list] = ([], [])  # IoU of the moved object's box / the reference object's, by index
     for b, rows, n in _batches(moments, batch_size):
         cache, logits, gate, _ = policy.decide(
             policy.params, _inputs(policy, rows), np.zeros(len(rows), bool)
@@ -210,6 +212,8 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
                 continue
             exact.append(r.subtask == text)
             scores.append(compare_sketches(sketch, truth))
+            for i, truth_box in enumerate(truth.boxes[:2]):
+                boxes[i].append(box_iou(sketch.boxes[i], truth_box) if len(sketch.boxes) > i else 0.0)
             got.append(repr(sketch))
             truths.append(repr(truth))
     decoded = len(exact)
@@ -219,7 +223,8 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
         "decoded": decoded,
         "parse_failure_rate": failures / decoded if decoded else None,
         "subtask_exact_match": _mean(exact),
-        "box_iou": _mean([s.box_iou for s in scores]),
+        "box_iou": _mean(boxes[0]),
+        "ref_box_iou": _mean(boxes[1]),
         "point_error_px": _mean([s.point_error for s in scores]),
         "star_error_px": _mean([s.star_error for s in scores]),
         "distinct_sketches": len(set(got)) / len(got) if got else None,
@@ -431,10 +436,11 @@ def format_report(d: dict) -> str:
         *(f"{name:<18}" + "".join(num(v[u]) for u in units) for name, v in rows),
     ]
     r = d["reasoning"]
+    ref = f"reference box IoU {num(r['ref_box_iou'], 0)}, " if r.get("ref_box_iou") is not None else ""
     lines.append(
         f"reasoning: {r['n']} samples, gate reasons {num(r['gate_reason_rate'], 0)}; "
         f"{r['decoded']} decoded: parse failures {num(r['parse_failure_rate'], 0)}, "
-        f"subtask exact {num(r['subtask_exact_match'], 0)}, box IoU {num(r['box_iou'], 0)}, "
+        f"subtask exact {num(r['subtask_exact_match'], 0)}, box IoU {num(r['box_iou'], 0)}, {ref}"
         f"point error {num(r['point_error_px'], 0, 1)} px, star error {num(r['star_error_px'], 0, 1)} px, "
         f"distinct sketches {num(r.get('distinct_sketches'), 0)} "
         f"(ground truth {num(r.get('distinct_truth'), 0)})"

@@ -11,7 +11,9 @@ sketches are scored against the simulator's:
   boundary_error    mean |start difference| of subtasks paired in order (steps)
   count_match       share of episodes with as many automatic subtasks as GT ones
   box_iou           mean IoU of the automatic box (visible-mask box at the segment's first visible step)
-                    with the GT box (projected 3-D box of the object at the subtask start)
+                    with the GT box (projected 3-D box of the object at the subtask start); a GT
+                    sketch's second box (the object the goal is placed against, which annotation from
+                    the gripper and the masks cannot tell) is left out of the comparison
   point_error       mean distance of the grasp points (px); star_error: of the goal stars (px)
 
 `episode_agreement` / `summarise` / `format_report` work on any episodes with GT annotations and
@@ -21,6 +23,7 @@ masks or boxes (the tests use synthetic ones).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 import zlib
@@ -31,6 +34,7 @@ import numpy as np
 
 from sketcher_jax.data.annotate import GripperConfig, ObjectInfo, annotate, compare_annotations
 from sketcher_jax.data.episodes import Annotation, Episode
+from sketcher_jax.sketch import parse
 
 METRICS = ("boundary_recall", "boundary_error", "count_match", "box_iou", "point_error", "star_error")
 
@@ -62,10 +66,20 @@ def episode_agreement(
     auto = annotate(
         episode.replace(annotation=None), objects, masks=masks, boxes=boxes, gripper=gripper, seed=seed
     )
-    row = compare_annotations(auto, episode.annotation)
+    row = compare_annotations(auto, _moved_object_boxes(episode.annotation))
     row["boundary_recall"] = boundary_recall(auto, episode.annotation, tol)
     row["count_match"] = float(row["num_subtasks_diff"] == 0)
     return row
+
+
+def _moved_object_boxes(ann: Annotation) -> Annotation:
+    """`ann` with each subtask's sketch cut to its first box (the moved object's; see `box_iou` above)."""
+
+    def first_box(sub):
+        sk = parse(sub.sketch)
+        return dataclasses.replace(sub, sketch=dataclasses.replace(sk, boxes=sk.boxes[:1]).to_json())
+
+    return dataclasses.replace(ann, subtasks=tuple(map(first_box, ann.subtasks)))
 
 
 def summarise(rows: Sequence[dict[str, float]]) -> dict[str, float]:

@@ -5,6 +5,7 @@ Stage 1 (`stage1_samples`): from every annotated subtask of an episode dataset, 
 the subtask's keyframe (the frame its sketch is drawn in), with the subtask text as the referring
 expression:
   grounding   "Locate the object to move for: {subtask}. ..."     -> "[x1, y1, x2, y2]" (the sketch box)
+  grounding   "Locate the object the goal is placed against ..."  -> its box (the sketch's second box)
   pointing    "Point to where to grasp it for: {subtask}. ..."     -> "(x, y)" (the grasp point)
   pointing    "Point to where the object must go for: ..."         -> "(x, y)" (the goal star)
   spatial     "Which way must the object move for: ...?"           -> "right and up" (arrow direction)
@@ -69,8 +70,9 @@ from sketcher_jax.text import SequenceBuilder
 from sketcher_jax.text.sequence import SequenceTooLongError
 
 CORPUS_VERSION = "1.0.0"
-STAGE1_VERSION = 1  # part of the cached stage-1 corpus name: bump when stage1_samples changes
+STAGE1_VERSION = 2  # part of the cached stage-1 corpus name: bump when stage1_samples changes
 SPLIT = "train"
+_BOX_ROLES = ("the object to move", "the object the goal is placed against")  # a sketch's boxes, in order
 
 
 # -- stage-1 samples from annotated episodes ----------------------------------------------------------
@@ -111,12 +113,12 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
         mk = lambda prompt, target, kind, image=img, history=(): TextSample(  # noqa: E731
             prompt=prompt, target=target, images=(image,), history=tuple(history), kind=kind, source=source
         )
-        if sk.boxes:
-            x1, y1, x2, y2 = sk.boxes[0]
+        # the moved object's box, then the reference object's (mjx_envs Task.reference) where it has one
+        for which, (x1, y1, x2, y2) in zip(_BOX_ROLES, sk.boxes):
             box = f"[{_num(x1 * sx)}, {_num(y1 * sy)}, {_num(x2 * sx)}, {_num(y2 * sy)}]"
             out.append(
                 mk(
-                    f"Locate the object to move for: {what}. Give its bounding box [x1, y1, x2, y2].{px}",
+                    f"Locate {which} for: {what}. Give its bounding box [x1, y1, x2, y2].{px}",
                     box,
                     "grounding",
                 )

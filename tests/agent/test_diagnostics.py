@@ -2,6 +2,7 @@
 (teacher-forced inputs, shared flow noise in the swaps, reasoning scores) on a random `tiny` policy."""
 
 import copy
+import dataclasses
 import json
 
 import jax
@@ -22,6 +23,7 @@ from sketcher_jax.data import (
 from sketcher_jax.data.corpora import stage1_samples
 from sketcher_jax.data.samples import Ablation
 from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.sketch import parse
 from sketcher_jax.text import Tokenizer
 from tests.data import _synthetic as synthetic
 
@@ -160,6 +162,7 @@ def test_reasoning_scores(setup):
     assert good["parse_failure_rate"] == 0.0 and good["subtask_exact_match"] == 1.0
     assert good["box_iou"] == pytest.approx(1.0) and good["point_error_px"] == pytest.approx(0.0, abs=1e-6)
     assert good["star_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["ref_box_iou"] is None  # one-box sketches: no reference object
     assert good["distinct_sketches"] == good["distinct_truth"] > 1 / n
     # one memorised sketch whatever the frame: parsed, but only 1 of n distinct
     same = open_loop_report(scripted(policy, [targets[0]] * n), episodes, num_samples=n, batch_size=BATCH)
@@ -171,6 +174,39 @@ def test_reasoning_scores(setup):
     )
     r = bad["reasoning"]
     assert r["parse_failure_rate"] == 1.0 and r["subtask_exact_match"] == 0.0 and r["box_iou"] is None
+
+
+def test_reasoning_scores_each_box_by_its_role(setup):
+    """With a second box in the ground truth (the object the goal is placed against) the first box and the
+    second are scored apart: the right order scores 1 and 1, the two boxes swapped score neither."""
+    policy, _, episodes = setup
+    ref = (2.0, 2.0, 6.0, 6.0)
+
+    def with_ref(ep):
+        subs = []
+        for sub in ep.annotation.subtasks:
+            sk = parse(sub.sketch)
+            subs.append(
+                dataclasses.replace(sub, sketch=dataclasses.replace(sk, boxes=(*sk.boxes, ref)).to_json())
+            )
+        return ep.replace(annotation=dataclasses.replace(ep.annotation, subtasks=tuple(subs), replans=()))
+
+    episodes = [with_ref(ep) for ep in episodes]
+    builder = policy_samples(policy)
+    right, swapped = [], []
+    for ep in episodes:
+        for p in builder.agent_plans(ep):
+            text, sk = ep.annotation.subtasks[p.subtask].text, builder.model_sketch(ep, p.sketch)
+            right.append(policy.ablation.target(p.temporal, text, p.spatial, sk))
+            flip = dataclasses.replace(sk, boxes=sk.boxes[::-1])
+            swapped.append(policy.ablation.target(p.temporal, text, p.spatial, flip))
+    n = len(right)
+    good = open_loop_report(scripted(policy, right), episodes, num_samples=n, batch_size=BATCH)
+    assert good["reasoning"]["box_iou"] == pytest.approx(1.0)
+    assert good["reasoning"]["ref_box_iou"] == pytest.approx(1.0)
+    assert "reference box IoU" in format_report(good)
+    bad = open_loop_report(scripted(policy, swapped), episodes, num_samples=n, batch_size=BATCH)["reasoning"]
+    assert bad["box_iou"] < 0.5 and bad["ref_box_iou"] < 0.5
 
 
 def test_grounding_scores(setup):

@@ -49,6 +49,20 @@ def test_stage1_samples_follow_the_annotation():
     assert stage1_samples(S.episode(0, annotated=False)) == []
 
 
+def test_stage1_asks_for_the_reference_object_of_a_two_box_sketch():
+    """A sketch's second box (the object the goal is placed against) gets a grounding question of its own."""
+    ep = S.episode(0)
+    first = ep.annotation.subtasks[0]
+    sk = S.gt_sketch(0)
+    two = dataclasses.replace(sk, boxes=(*sk.boxes, (20.0, 4.0, 26.0, 10.0)))
+    subs = (dataclasses.replace(first, sketch=two.to_json()), *ep.annotation.subtasks[1:])
+    ep = ep.replace(annotation=dataclasses.replace(ep.annotation, subtasks=subs))
+    boxes = [s for s in stage1_samples(ep, image_size=16) if s.kind == "grounding"]
+    assert len(boxes) == 3 and [b.target for b in boxes[:2]][1] == "[10, 2, 13, 5]"
+    assert boxes[1].prompt.startswith("Locate the object the goal is placed against for: move the red cube.")
+    assert boxes[0].prompt.startswith("Locate the object to move for: move the red cube.")
+
+
 def test_corpus_round_trip(tmp_path):
     img = np.arange(5 * 7 * 3, dtype=np.uint8).reshape(5, 7, 3)
     path_img = tmp_path / "x.png"

@@ -16,6 +16,7 @@ import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
 from mjx_envs.env import ACTION_DIM, PROPRIO_DIM
 from mjx_envs.evaluate import batched_expert_fns, wilson_interval
+from sketcher_jax.sketch import box_iou
 
 B = 4
 TASK_NAMES = ("stack_blocks", "place_a2b_left", "place_a2b_right", "rotate_object")
@@ -90,7 +91,14 @@ def test_expert_rollout_success_and_gt_sketches(name):
             g = jax.tree.map(lambda x, b=b: np.asarray(x[b]), gt)
             assert g["visible"]
             sk = sketch_gt.to_sketch(env, g)
-            assert sk.counts()["bbox"] == 1 and sk.counts()["arrow"] == 1
+            # a second box for the object the goal is placed against (blocks), none for bins and turns
+            has_ref = name in ("stack_blocks", "place_a2b_left", "place_a2b_right")
+            assert (int(g["ref"]) >= 0) == has_ref and sk.counts()["bbox"] == 1 + has_ref
+            assert sk.counts()["arrow"] == 1
+            if has_ref:
+                assert box_iou(sk.boxes[0], sk.boxes[1]) < 0.5
+                rx1, ry1, rx2, ry2 = sk.boxes[1]
+                assert 3 < rx2 - rx1 < W / 3 and 3 < ry2 - ry1 < H / 3
             x1, y1, x2, y2 = sk.boxes[0]
             px, py = g["point"]  # projected object centre
             assert x1 <= px <= x2 and y1 <= py <= y2

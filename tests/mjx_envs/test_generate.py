@@ -59,13 +59,22 @@ def test_shapes_annotation_sketches_and_text(episodes):
             assert ep.language_instruction in s.temporal and s.text in s.temporal
             assert not any(f" {w} a " in f" {s.temporal} {s.spatial} " for w in ("the", "a", "an"))
             sk = validate(parse(s.sketch), SIZE, SIZE)
-            assert len(sk.boxes) == len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
+            assert len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
+            assert len(sk.boxes) == 2  # the moved block, then the block the goal is placed against
             (x1, y1, x2, y2), (px, py) = sk.boxes[0], sk.points[0]
             assert x1 <= px <= x2 and y1 <= py <= y2  # grasp point on the target's box
             assert sk.arrows[0] == (*sk.points[0], *sk.star_points[0])
-            assert all(float(v).is_integer() for v in sk.boxes[0] + sk.points[0] + sk.star_points[0])
-            colour = s.text.split()[2]  # "place the <colour> block ..."
-            assert colour in s.spatial
+            assert all(
+                float(v).is_integer() for v in sk.boxes[0] + sk.boxes[1] + sk.points[0] + sk.star_points[0]
+            )
+            # "... to the left of B": the star sits beside B's box (left in the ego view), level with it
+            (r1, ry1, _, ry2), (sx, sy) = sk.boxes[1], sk.star_points[0]
+            assert sx < r1 and ry1 - 3 <= sy <= ry2 + 3
+            colour, ref = (
+                s.text.split()[2],
+                s.text.split()[-2],
+            )  # "place the <colour> block ... the <ref> block"
+            assert colour in s.spatial and f"{ref} block" in s.spatial.split(".")[-2]
     assert not np.array_equal(episodes[0].base_rgb[0], episodes[1].base_rgb[0])  # different seeds
 
 

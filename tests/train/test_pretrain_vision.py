@@ -1,6 +1,7 @@
 """Vision pre-training (stage 0): located-object frames from annotations, a tower that learns to point at
 the named object, and an export that `train.main` starts from."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -155,3 +156,30 @@ def test_cli_errors_name_the_problem(tmp_path):
     unannotated = _cli(f"--data={plain}", f"--out={tmp_path / 'o'}")
     assert unannotated.returncode == 2 and "Traceback" not in unannotated.stderr
     assert "no subtask both names an object" in unannotated.stderr
+
+
+def test_a_second_box_is_asked_for_by_the_second_named_object(tmp_path, model):
+    """A two-box sketch (the moved object, then the one the goal is placed against) with a text naming both:
+    each frame asks for both objects, each at its own box's centre."""
+    ref = (20.0, 4.0, 26.0, 10.0)
+    episodes = []
+    for i in range(2):
+        ep = synthetic.episode(i)
+        sub = ep.annotation.subtasks[0]
+        sk = synthetic.gt_sketch(0)
+        sub = dataclasses.replace(
+            sub,
+            text="move the red cube left of the blue bowl",
+            sketch=dataclasses.replace(sk, boxes=(*sk.boxes, ref)).to_json(),
+        )
+        episodes.append(ep.replace(annotation=dataclasses.replace(ep.annotation, subtasks=(sub,))))
+    write_dataset(tmp_path / "two", episodes)
+    S = model.config.vision.image_size
+    f = grounding_frames(tmp_path / "two", S, frames=3, sketch=False)
+    assert f.labels == ("blue bowl", "red cube") and len(f.query) == 2 * 2 * 3
+    scale = S / synthetic.SIZE
+    x1, y1, x2, y2 = synthetic.gt_sketch(0).boxes[0]
+    for label, (a, b, c, d) in (("red cube", (x1, y1, x2, y2)), ("blue bowl", ref)):
+        rows = f.query == f.labels.index(label)
+        np.testing.assert_allclose(f.centre[rows], [[(a + c) / 2 * scale, (b + d) / 2 * scale]] * 6)
+    assert (f.image[f.query == 0] == f.image[f.query == 1]).all()  # the same frames
