@@ -44,7 +44,7 @@ import numpy as np
 
 from sketcher_jax.agent.policy import Policy
 from sketcher_jax.data.annotate import compare_sketches
-from sketcher_jax.data.corpora import stage1_samples
+from sketcher_jax.data.corpora import question_role, stage1_samples
 from sketcher_jax.data.episodes import Episode, EpisodeReader
 from sketcher_jax.data.samples import NUM_IMAGES, Plan, SampleBuilder, SampleConfig, resize
 from sketcher_jax.sketch import Sketch, SketchError, box_iou, validate
@@ -333,8 +333,10 @@ def grounding_report(
     """Greedy answers to up to `num_samples` stage-1 grounding ("[x1, y1, x2, y2]") and pointing ("(x,
     y)") questions on `episodes`, asked as training asks them (the keyframe in image slot 0, the other
     slots masked), scored against the ground truth in the model's frame: {"grounding": {n, box_iou,
-    centre_error_px, unparsed}, "pointing": {n, point_error_px, unparsed}}. An answer without the
-    right count of numbers (or a gate that does not reason) counts as unparsed."""
+    centre_error_px, unparsed}, "pointing": {n, point_error_px, unparsed}, "by_role": {role: {n,
+    error_px, unparsed}}}, the roles being `data.corpora.QUESTION_ROLES` (object / reference box by
+    centre error, grasp / goal point). An answer without the right count of numbers (or a gate that does
+    not reason) counts as unparsed."""
     if num_samples < 1 or batch_size < 1:
         raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
     if isinstance(episodes, (str, os.PathLike)):
@@ -351,6 +353,7 @@ def grounding_report(
     rng = np.random.default_rng(seed)
     questions = [questions[i] for i in np.sort(rng.permutation(len(questions))[:num_samples])]
     scores: dict[str, dict[str, list]] = {k: {"score": [], "error": []} for k in ("grounding", "pointing")}
+    by_role: dict[str, list] = {}
     blank = np.zeros((S, S, 3), np.uint8)
     key = jax.random.key(seed)
     for b, rows, n in _batches(questions, batch_size):
@@ -390,17 +393,24 @@ def grounding_report(
             else:
                 err = np.abs(np.subtract(got, truth)).mean() if ok else np.nan
             scores[q.kind]["error"].append(err)
+            by_role.setdefault(question_role(q.prompt) or q.kind, []).append(err)
     out = {}
     for kind, metric in (("grounding", "centre_error_px"), ("pointing", "point_error_px")):
-        errors = scores[kind]["error"]
-        out[kind] = {
-            "n": len(errors),
-            metric: _mean(errors),
-            "unparsed": int(np.isnan(np.asarray(errors, np.float64)).sum()) if errors else 0,
-        }
+        e = _error_summary(scores[kind]["error"])
+        out[kind] = {"n": e["n"], metric: e["error_px"], "unparsed": e["unparsed"]}
         if kind == "grounding":
             out[kind]["box_iou"] = _mean(scores[kind]["score"])
+    out["by_role"] = {role: _error_summary(errors) for role, errors in by_role.items()}
     return out
+
+
+def _error_summary(errors: list[float]) -> dict:
+    """{n, error_px (mean of the parsed), unparsed (NaN entries)} of a list of errors."""
+    return {
+        "n": len(errors),
+        "error_px": _mean(errors),
+        "unparsed": int(np.isnan(np.asarray(errors, np.float64)).sum()),
+    }
 
 
 def format_grounding(d: dict) -> str:
@@ -413,7 +423,8 @@ def format_grounding(d: dict) -> str:
     return (
         f"grounding (stage-1 questions, greedy): {g['n']} boxes, IoU {num(g.get('box_iou'))}, centre error "
         f"{num(g['centre_error_px'])} px, {g['unparsed']} unparsed; {p['n']} points, error "
-        f"{num(p['point_error_px'])} px, {p['unparsed']} unparsed"
+        f"{num(p['point_error_px'])} px, {p['unparsed']} unparsed; by question: "
+        + ", ".join(f"{role} {num(r['error_px'])} px ({r['n']})" for role, r in d.get("by_role", {}).items())
     )
 
 

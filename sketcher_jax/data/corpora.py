@@ -72,7 +72,19 @@ from sketcher_jax.text.sequence import SequenceTooLongError
 CORPUS_VERSION = "1.0.0"
 STAGE1_VERSION = 2  # part of the cached stage-1 corpus name: bump when stage1_samples changes
 SPLIT = "train"
-_BOX_ROLES = ("the object to move", "the object the goal is placed against")  # a sketch's boxes, in order
+# What each stage-1 box / point question asks for, by the words its prompt opens with (the diagnostics'
+# grounding report scores each apart): a sketch's boxes in order, then its grasp point and goal star.
+QUESTION_ROLES = {
+    "object box": "Locate the object to move",
+    "reference box": "Locate the object the goal is placed against",
+    "grasp point": "Point to where to grasp the object",
+    "goal point": "Point to where the object must go",
+}
+
+
+def question_role(prompt: str) -> str | None:
+    """The `QUESTION_ROLES` key of a stage-1 prompt; None for other questions."""
+    return next((role for role, words in QUESTION_ROLES.items() if prompt.startswith(words)), None)
 
 
 # -- stage-1 samples from annotated episodes ----------------------------------------------------------
@@ -114,11 +126,11 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
             prompt=prompt, target=target, images=(image,), history=tuple(history), kind=kind, source=source
         )
         # the moved object's box, then the reference object's (mjx_envs Task.reference) where it has one
-        for which, (x1, y1, x2, y2) in zip(_BOX_ROLES, sk.boxes):
+        for role, (x1, y1, x2, y2) in zip(("object box", "reference box"), sk.boxes):
             box = f"[{_num(x1 * sx)}, {_num(y1 * sy)}, {_num(x2 * sx)}, {_num(y2 * sy)}]"
             out.append(
                 mk(
-                    f"Locate {which} for: {what}. Give its bounding box [x1, y1, x2, y2].{px}",
+                    f"{QUESTION_ROLES[role]} for: {what}. Give its bounding box [x1, y1, x2, y2].{px}",
                     box,
                     "grounding",
                 )
@@ -127,7 +139,7 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
             x, y = sk.points[0]
             out.append(
                 mk(
-                    f"Point to where to grasp the object for: {what}.{px}",
+                    f"{QUESTION_ROLES['grasp point']} for: {what}.{px}",
                     f"({_num(x * sx)}, {_num(y * sy)})",
                     "pointing",
                 )
@@ -143,7 +155,7 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
             x, y = sk.star_points[0]
             out.append(
                 mk(
-                    f"Point to where the object must go for: {what}.{px}",
+                    f"{QUESTION_ROLES['goal point']} for: {what}.{px}",
                     f"({_num(x * sx)}, {_num(y * sy)})",
                     "pointing",
                 )

@@ -20,7 +20,7 @@ from sketcher_jax.data import (
     policy_norm_stats,
     write_dataset,
 )
-from sketcher_jax.data.corpora import stage1_samples
+from sketcher_jax.data.corpora import QUESTION_ROLES, question_role, stage1_samples
 from sketcher_jax.data.samples import Ablation
 from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.sketch import parse
@@ -228,6 +228,12 @@ def test_grounding_scores(setup):
     assert good["grounding"]["centre_error_px"] == pytest.approx(0.0, abs=1e-6)
     assert good["pointing"]["point_error_px"] == pytest.approx(0.0, abs=1e-6)
     assert good["grounding"]["unparsed"] == good["pointing"]["unparsed"] == 0
+    # each question role scored apart (these one-box sketches have no reference box)
+    roles = {r: sum(question_role(q.prompt) == r for q in questions) for r in QUESTION_ROLES}
+    assert {r: v["n"] for r, v in good["by_role"].items()} == {r: c for r, c in roles.items() if c}
+    assert roles["grasp point"] and roles["goal point"] and not roles["reference box"]
+    assert all(v["error_px"] == pytest.approx(0.0, abs=1e-6) for v in good["by_role"].values())
+    assert "goal point 0.00 px" in format_grounding(good)
     bad = grounding_report(scripted(policy, ["nowhere"] * n), episodes, num_samples=n, batch_size=BATCH)
     assert bad["grounding"]["unparsed"] == counts["grounding"] and bad["grounding"]["box_iou"] == 0.0
     assert bad["pointing"]["point_error_px"] is None
