@@ -2,8 +2,9 @@
 # The CPU learning run of issue 14: `mini` on place_a2b_left, stages 0, 1, (2) and 3 in a row, then closed
 # loop on 64 held-out layouts with the model's own sketches and with ground-truth ones, the open-loop
 # diagnostics and stage 1's grounding report.
-#   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7)
-#   stage 0   the vision tower pre-trained to locate the named block and the sketch's points
+#   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7); since
+#             session 14 their sketches have a second box, the block the goal is placed against
+#   stage 0   the vision tower pre-trained to locate the named blocks and the sketch's points
 #   stage 1   grounding / pointing / planning questions answered in text, on the frozen stage-0 tower
 #   stage 2   (S2_STEPS > 0) the reasoning-to-sketch samples alone, on S2_DATA (default: the training
 #             episodes; more layouts than stage 3 uses), tower and action expert frozen
