@@ -59,7 +59,8 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
-    """Env knobs: control rate, image size for ground-truth sketches, failure thresholds, disturbances."""
+    """Env knobs: control rate, image size for ground-truth sketches, failure thresholds, disturbances,
+    the ground-truth sketch's reference box."""
 
     n_substeps: int = 20
     image_width: int = 224
@@ -71,6 +72,7 @@ class EnvConfig:
     yaw_range: float = 0.4  # initial object yaw in [-yaw_range, yaw_range] (rad)
     disturb_prob: float = 0.0  # probability per episode of one disturbance (object teleported)
     disturb_window: tuple[int, int] = (10, 40)  # control steps [lo, hi] the disturbance step is drawn from
+    reference_box: bool = False  # GT sketches also box the object the goal is placed against (Task.reference)
 
     def __post_init__(self):
         if not 0.0 <= self.disturb_prob <= 1.0:

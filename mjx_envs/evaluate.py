@@ -2,7 +2,7 @@
 
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
     python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
-        [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N]
+        [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N] [--reference-box]
 
 N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
 With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
@@ -13,6 +13,10 @@ fallbacks, mode switches, HITL corrections, the time split (prefill / reasoning 
 rendering / host) and `success_per_second` (success rate / wall seconds of an episode, the paper's
 SR-per-time view). `--video DIR` writes MP4s of the first `--video-envs` envs with the current
 sketch and subtask overlaid. `evaluate_agent` is also what training calls for in-training evaluation.
+`--reference-box` (`EnvConfig.reference_box`) gives block tasks' ground-truth sketches the second box
+(the object the goal is placed against), as `mjx_envs.generate --reference-box` does: pass it when the
+policy was trained on such data, so that the ground-truth sketches `--hitl gt` / `oracle` hand the policy
+are like the ones it was trained on.
 
 Held-out layouts: evaluation env keys come from their own stream (`eval_keys`: the seed folded with
 `EVAL_STREAM`, then split), while training episodes use `generate._episode_keys` (the seed folded with
@@ -609,6 +613,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=None, help="control steps (default: the env's)")
     p.add_argument("--disturb", type=float, default=0.0, help="probability per episode of a disturbance")
+    p.add_argument(
+        "--reference-box",
+        action="store_true",
+        help="block tasks: ground-truth sketches (--hitl gt / oracle) draw a second box around the object "
+        "the goal is placed against; match the policy's training data (generate --reference-box)",
+    )
     p.add_argument("--out", default="metrics.json")
     p.add_argument("--chunk", type=int, default=32, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--no-progress", action="store_true")
@@ -648,7 +658,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if a.policy == "expert":
         if a.hitl or a.ablate or a.diagnostics:
             p.error("--hitl, --ablate and --diagnostics apply to a model policy, not to the expert")
-        env = mjx_envs.make(a.task, disturb_prob=a.disturb)
+        env = mjx_envs.make(a.task, disturb_prob=a.disturb, reference_box=a.reference_box)
         steps = a.max_steps or env.max_steps
         metrics = evaluate_expert(
             env, a.num_envs, a.seed, steps, not a.no_progress, a.chunk, video=a.video, video_envs=a.video_envs
@@ -667,7 +677,9 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         elif a.hitl == "gt":
             hitl = GroundTruthSketcher()
         S = policy.image_size
-        env = mjx_envs.make(a.task, image_width=S, image_height=S, disturb_prob=a.disturb)
+        env = mjx_envs.make(
+            a.task, image_width=S, image_height=S, disturb_prob=a.disturb, reference_box=a.reference_box
+        )
         steps = a.max_steps or env.max_steps
         metrics = evaluate_agent(
             env,

@@ -2,7 +2,7 @@
 
     python -m mjx_envs.generate --task place_a2b_left [--task stack_blocks ...] --episodes 100 --out DIR \
         [--seed 0] [--image-size 224] [--chunk 16] [--max-steps N] [--disturb P] [--action-noise M] \
-        [--overwrite] [--no-progress]
+        [--reference-box] [--overwrite] [--no-progress]
 
 Why: the model trains on (ego + wrist images, proprio, action) trajectories annotated with subtasks,
 Visual Sketches and reasoning. In simulation all of that comes from ground truth, so no automatic
@@ -30,6 +30,11 @@ Noise injection (`--action-noise M`, metres; DART): the executed command gets a 
 of scale M while the expert moves (`expert.noisy`), and the frame records the clean command. A cloned
 policy then sees states off the clean path labelled with the way back, which it needs in closed loop,
 where its own errors take it off that path.
+
+Reference box (`--reference-box`, `EnvConfig.reference_box`; off by default): block tasks' sketches get a
+second box, the object the goal is placed against (`Task.reference`), and the spatial reasoning names it.
+Off, the sketch has the moved object's box only. Evaluate with the same setting (`mjx_envs.evaluate
+--reference-box`): `--hitl gt` and the oracle draw the env's ground truth.
 
 Determinism: episode i of a task depends only on (seed, task, i) (its env key is folded in, its text
 paraphrases come from a numpy generator seeded likewise), so the same seed gives identical arrays.
@@ -82,30 +87,39 @@ log = logging.getLogger(__name__)
 SETTLE_STEPS = 4  # frames kept after the first successful state (the gripper opening / retreating)
 NOISE_STREAM = 0x0D0A  # folded into the episode key for the injected action noise (disturbances use 1)
 MAX_ACTION_NOISE = 0.05  # m: the largest scale accepted (0.03 keeps 793 of 800 episodes; RESULTS.md)
-GENERATOR_VERSION = 1  # part of the builtin dataset's cache key: bump when the episodes change
+GENERATOR_VERSION = 2  # part of the builtin dataset's cache key: bump when the episodes change
 
 
 # -- compiled rollout ---------------------------------------------------------------------------------
 
 
-def rollout_fns(task: str, image_size: int, disturb: float = 0.0, masks: bool = False):
+def rollout_fns(
+    task: str, image_size: int, disturb: float = 0.0, masks: bool = False, reference_box: bool = False
+):
     """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
-    and (task, image size, disturbance probability, masks). With `masks`, every record also holds
-    "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic annotation sees;
-    `sketcher_jax.data.agreement`). `step(state, expert_state, action_noise=0.0)`: with noise > 0 (m)
-    the executed action carries the expert's injected noise (`expert.noisy`) while the record keeps the
-    clean action; the noise scale is traced, so clean and noisy rollouts share one compilation.
+    and (task, image size, disturbance probability, masks, `EnvConfig.reference_box`). With `masks`,
+    every record also holds "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic
+    annotation sees; `sketcher_jax.data.agreement`). `step(state, expert_state, action_noise=0.0)`: with
+    noise > 0 (m) the executed action carries the expert's injected noise (`expert.noisy`) while the
+    record keeps the clean action; the noise scale is traced, so clean and noisy rollouts share one
+    compilation.
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
-    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks))
+    return _build_rollout_fns(str(task), int(image_size), float(disturb), bool(masks), bool(reference_box))
 
 
 @functools.cache
-def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool):
+def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, reference_box: bool):
     from mjx_envs.render import Renderer
 
-    env = mjx_envs.make(task, image_width=image_size, image_height=image_size, disturb_prob=disturb)
+    env = mjx_envs.make(
+        task,
+        image_width=image_size,
+        image_height=image_size,
+        disturb_prob=disturb,
+        reference_box=reference_box,
+    )
     renderer = Renderer(
         env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
     )
@@ -199,7 +213,7 @@ _SPATIAL_IN_PLACE = (  # rotations: the object turns where it stands (star on th
     "I box the {target} ({region} of the image) and mark its grasp point; its goal is the same spot, so the "
     "star and the arrow collapse onto that point, and the curved arrow shows the quarter turn {way}.",
 )
-_REFERENCE = (  # the sketch's second box: the object the goal is placed against (Task.reference)
+_REFERENCE = (  # the sketch's second box (EnvConfig.reference_box): the object the goal is placed against
     " A second box outlines the {ref}, which the goal is placed against.",
     " The {ref}, which fixes the goal, gets a box of its own.",
 )
@@ -356,6 +370,7 @@ def iter_episodes(
     stats: GenerationStats | None = None,
     disturb: float = 0.0,
     action_noise: float = 0.0,
+    reference_box: bool = False,
 ) -> Iterator[Episode]:
     """Generates lazily (chunk by chunk) what `generate_episodes` returns; fills `stats` on the way.
 
@@ -375,7 +390,7 @@ def iter_episodes(
     stats = stats if stats is not None else GenerationStats(task)
     stats.requested += num_episodes
     t_start = time.perf_counter()
-    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb))
+    env, _, reset, step = rollout_fns(task, int(image_size), float(disturb), reference_box=reference_box)
     max_steps = int(max_steps or env.max_steps)
     chunk = min(chunk, num_episodes)
     bar = None  # opened once the rollout step has compiled, so that its rate is the steady one
@@ -444,13 +459,15 @@ def generate_episodes(
     progress: bool = True,
     disturb: float = 0.0,
     action_noise: float = 0.0,
+    reference_box: bool = False,
 ) -> list[Episode]:
     """`num_episodes` expert rollouts of `task` as annotated `Episode`s, minus the dropped ones.
 
     Images are `image_size` square (ego = base_rgb, the sketch frame; wrist = wrist_rgb); `chunk` envs
     run per compiled batch; `max_steps` defaults to the env's (`TabletopEnv.max_steps`); `disturb` is the
     probability of a disturbance per episode; `action_noise` the scale (m) of the injected demonstration
-    noise (module docstring). Same arguments -> identical episodes.
+    noise; `reference_box` gives block tasks' sketches the second box (module docstring). Same arguments
+    -> identical episodes.
     """
     stats = GenerationStats(task)
     episodes = list(
@@ -465,6 +482,7 @@ def generate_episodes(
             stats=stats,
             disturb=disturb,
             action_noise=action_noise,
+            reference_box=reference_box,
         )
     )
     log.info(stats.summary())
@@ -490,6 +508,7 @@ def write_generated(
     name: str = "",
     disturb: float = 0.0,
     action_noise: float = 0.0,
+    reference_box: bool = False,
     format: str = "sketcher",
 ) -> tuple[dict, list[GenerationStats]]:
     """Generates every task's episodes into one dataset at `out`, streamed and written atomically.
@@ -522,6 +541,7 @@ def write_generated(
                 stats=st,
                 disturb=disturb,
                 action_noise=action_noise,
+                reference_box=reference_box,
             )
             log.info(st.summary())
 
@@ -653,6 +673,12 @@ def main(argv=None) -> int:
         "frames record the clean commands",
     )
     p.add_argument(
+        "--reference-box",
+        action="store_true",
+        help="block tasks: the ground-truth sketch draws a second box around the object the goal is placed "
+        "against (and the reasoning names it); evaluate with the same flag",
+    )
+    p.add_argument(
         "--format",
         choices=("sketcher", "rlds"),
         default="sketcher",
@@ -684,6 +710,7 @@ def main(argv=None) -> int:
         progress=not a.no_progress,
         disturb=a.disturb,
         action_noise=a.action_noise,
+        reference_box=a.reference_box,
         format=a.format,
     )
     for st in stats:

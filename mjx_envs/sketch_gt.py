@@ -1,10 +1,11 @@
 """Ground-truth Visual Sketch of the current subtask, from geometry projected into the ego camera.
 
 For subtask k ("move object o to goal g, turning it by dyaw"):
-  bbox        image box of o's 8 projected box corners; then, for tasks whose goal is defined against
-              another object (`Task.reference`: "left of the red block", "on the red block"), that
-              object's box as the sketch's second box, so that the goal star can be read off a
-              located object rather than from empty table
+  bbox        image box of o's 8 projected box corners; then, with `EnvConfig.reference_box` (off by
+              default; `generate --reference-box`) and for tasks whose goal is defined against another
+              object (`Task.reference`: "left of the red block", "on the red block"), that object's box
+              as the sketch's second box, so that the goal star can be read off a located object rather
+              than from empty table (it did not help: WORKSPACE.md)
   point       grasp keypoint: o's projected centre
   star_point  o's goal centre, projected
   arrow       point -> star_point
@@ -35,7 +36,8 @@ def ego_camera(env, data) -> cam.Camera:
 def gt_arrays(env, state) -> dict[str, jax.Array]:
     """Per-env ground truth: subtask int32[], bbox f32[4], point f32[2], star f32[2], arrow f32[4],
     rotation int32[] (+1 ccw, -1 cw, 0 none), visible bool[] (all projected points in front), and the
-    reference object ref int32[] (-1 for none) with its box ref_bbox f32[4] (zeros for none)."""
+    reference object ref int32[] (-1 for none, and always with `env.config.reference_box` off) with its
+    box ref_bbox f32[4] (zeros for none)."""
     task, d = env.task, state.data
     k = env.current_subtask(state.info)
     obj, goal, _ = task.goal(env, d, state.info["task"], k)
@@ -43,7 +45,7 @@ def gt_arrays(env, state) -> dict[str, jax.Array]:
     centre = env.obj_pos(d)[obj]
     half = jnp.asarray(env.obj_size)[obj]
     bbox = cam.project_box(centre, half, env.obj_mat(d)[obj], camera)
-    ref = task.reference(env, d, state.info["task"], k)
+    ref = task.reference(env, d, state.info["task"], k) if env.config.reference_box else jnp.int32(-1)
     has_ref, r = ref >= 0, jnp.maximum(ref, 0)
     ref_bbox = cam.project_box(env.obj_pos(d)[r], jnp.asarray(env.obj_size)[r], env.obj_mat(d)[r], camera)
     uv, depth = cam.project(jnp.stack([centre, goal]), camera)

@@ -12,8 +12,9 @@ the trained tower and every other group exactly `train.main`'s fresh init, for `
 Targets come from the dataset's annotations: for each subtask whose sketch has a box and whose text names
 an object ("... the red block ..."), the frames from its keyframe until the object can have moved
 (`frames` steps, at most the subtask's end) with the box centre as the target. The query is the object's
-two-word label ("red block"), from a vocabulary built from the data. A sketch's second box (the object the
-goal is placed against, named second: "... left of the yellow block") is a second query on the same frames.
+two-word label ("red block"), from a vocabulary built from the data. A sketch's second box, where it has one
+(`mjx_envs.generate --reference-box`: the object the goal is placed against, named second: "... left of the
+yellow block"), is a second query on the same frames.
 With `sketch=True` the same frames are also drawn with the subtask's sketch exactly as stage 3 draws the
 model's sketch image, and asked for the named objects again (the drawn lines must not hide them) and for
 the sketch's own primitives: the (first) box ("sketch box") and the goal star ("sketch goal"), with no

@@ -75,7 +75,8 @@ class Task(abc.ABC):
 
     def reference(self, env, data, tvars, k) -> jax.Array:
         """int32[]: the object subtask k's goal is defined against ("left of the red block", "on the red
-        block"), whose box the ground-truth sketch draws after the moved object's; -1 for none."""
+        block"), whose box the ground-truth sketch draws after the moved object's when
+        `EnvConfig.reference_box` is on; -1 for none."""
         return jnp.full((), -1, jnp.int32)
 
     def rotation(self, tvars, k) -> jax.Array:

@@ -5,7 +5,8 @@ Stage 1 (`stage1_samples`): from every annotated subtask of an episode dataset, 
 the subtask's keyframe (the frame its sketch is drawn in), with the subtask text as the referring
 expression:
   grounding   "Locate the object to move for: {subtask}. ..."     -> "[x1, y1, x2, y2]" (the sketch box)
-  grounding   "Locate the object the goal is placed against ..."  -> its box (the sketch's second box)
+  grounding   "Locate the object the goal is placed against ..."  -> its box (the sketch's second box,
+                                                                where it has one: generate --reference-box)
   pointing    "Point to where to grasp it for: {subtask}. ..."     -> "(x, y)" (the grasp point)
   pointing    "Point to where the object must go for: ..."         -> "(x, y)" (the goal star)
   spatial     "Which way must the object move for: ...?"           -> "right and up" (arrow direction)
@@ -125,7 +126,8 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
         mk = lambda prompt, target, kind, image=img, history=(): TextSample(  # noqa: E731
             prompt=prompt, target=target, images=(image,), history=tuple(history), kind=kind, source=source
         )
-        # the moved object's box, then the reference object's (mjx_envs Task.reference) where it has one
+        # the moved object's box, then the reference object's where it has one (mjx_envs Task.reference,
+        # with `generate --reference-box`)
         for role, (x1, y1, x2, y2) in zip(("object box", "reference box"), sk.boxes):
             box = f"[{_num(x1 * sx)}, {_num(y1 * sy)}, {_num(x2 * sx)}, {_num(y2 * sy)}]"
             out.append(

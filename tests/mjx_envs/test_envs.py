@@ -69,7 +69,8 @@ def test_expert_rollout_success_and_gt_sketches(name):
         _check_reset_determinism_shapes_and_blowup_detection(env, reset, step)
     if name in NEW_TASKS:
         _check_reset_shapes(env, reset)
-    gt_fn = jax.jit(jax.vmap(lambda s: sketch_gt.gt_arrays(env, s)))
+    ref_env = mjx_envs.make(name, reference_box=True)  # the same states' GT with the reference box on
+    gt_fn = jax.jit(jax.vmap(lambda s: (sketch_gt.gt_arrays(env, s), sketch_gt.gt_arrays(ref_env, s))))
     state, es = reset(jax.random.split(jax.random.PRNGKey(7), B))
     gts = [gt_fn(state)]
     for t in range(env.task.max_steps):
@@ -86,18 +87,25 @@ def test_expert_rollout_success_and_gt_sketches(name):
     assert np.all((steps > 0) & (steps <= env.task.max_steps))
     # Ground-truth sketches along the way: valid, and plausible (the box holds the projected centre).
     W, H = env.config.image_width, env.config.image_height
-    for gt in gts:
+    assert not env.config.reference_box  # off by default
+    for gt, ref_gt in gts:
         for b in range(B):
             g = jax.tree.map(lambda x, b=b: np.asarray(x[b]), gt)
             assert g["visible"]
             sk = sketch_gt.to_sketch(env, g)
-            # a second box for the object the goal is placed against (blocks), none for bins and turns
+            assert int(g["ref"]) == -1 and sk.counts()["bbox"] == 1 and sk.counts()["arrow"] == 1
+            # reference_box: a second box for the object the goal is placed against (blocks), none for
+            # bins and turns; everything else as without
+            r = jax.tree.map(lambda x, b=b: np.asarray(x[b]), ref_gt)
+            for key in g.keys() - {"ref", "ref_bbox"}:
+                np.testing.assert_array_equal(r[key], g[key], err_msg=key)
             has_ref = name in ("stack_blocks", "place_a2b_left", "place_a2b_right")
-            assert (int(g["ref"]) >= 0) == has_ref and sk.counts()["bbox"] == 1 + has_ref
-            assert sk.counts()["arrow"] == 1
+            two = sketch_gt.to_sketch(ref_env, r)
+            assert (int(r["ref"]) >= 0) == has_ref and two.counts()["bbox"] == 1 + has_ref
+            assert two.boxes[0] == sk.boxes[0]
             if has_ref:
-                assert box_iou(sk.boxes[0], sk.boxes[1]) < 0.5
-                rx1, ry1, rx2, ry2 = sk.boxes[1]
+                assert box_iou(two.boxes[0], two.boxes[1]) < 0.5
+                rx1, ry1, rx2, ry2 = two.boxes[1]
                 assert 3 < rx2 - rx1 < W / 3 and 3 < ry2 - ry1 < H / 3
             x1, y1, x2, y2 = sk.boxes[0]
             px, py = g["point"]  # projected object centre

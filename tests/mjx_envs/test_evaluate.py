@@ -36,6 +36,24 @@ def test_expert_metrics_and_video(tmp_path):
     assert ok and img.shape[:2] == (224 + video_mod.CAPTION_H, 224)
 
 
+def test_cli_reference_box_flag(monkeypatch):
+    """`--reference-box` makes the env's ground-truth sketches box the reference object; off without it."""
+    seen = []
+
+    class Made(Exception):
+        pass
+
+    def fake_make(task, **config):
+        seen.append(config["reference_box"])
+        raise Made
+
+    monkeypatch.setattr(mjx_envs, "make", fake_make)
+    for extra in ([], ["--reference-box"]):
+        with pytest.raises(Made):
+            evaluate.main(["--task", "place_a2b_left", "--no-progress", *extra])
+    assert seen == [False, True]
+
+
 # -- failure attribution on hand-made records ------------------------------------------------------------
 
 

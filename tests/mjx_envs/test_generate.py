@@ -1,10 +1,13 @@
 """mjx_envs.generate on CPU: shapes, GT annotation, determinism, CLI dataset, builtin dataset cache.
 
 Kept fast: one task (place_a2b_left, ~40 steps), 2 episodes, 32 px, chunk 2, so the batched
-record-and-step function compiles once per process and every later rollout takes about a second.
+record-and-step function compiles once per process and every later rollout takes about a second
+(`reference_box` episodes are rebuilt from a replay through it, not rolled out with a compile of their own).
 """
 
+import dataclasses
 import os
+import zlib
 
 import jax
 import numpy as np
@@ -59,44 +62,81 @@ def test_shapes_annotation_sketches_and_text(episodes):
             assert ep.language_instruction in s.temporal and s.text in s.temporal
             assert not any(f" {w} a " in f" {s.temporal} {s.spatial} " for w in ("the", "a", "an"))
             sk = validate(parse(s.sketch), SIZE, SIZE)
-            assert len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
-            assert len(sk.boxes) == 2  # the moved block, then the block the goal is placed against
+            # one box (the moved block): the reference box is off by default
+            assert len(sk.boxes) == len(sk.points) == len(sk.star_points) == len(sk.arrows) == 1
             (x1, y1, x2, y2), (px, py) = sk.boxes[0], sk.points[0]
             assert x1 <= px <= x2 and y1 <= py <= y2  # grasp point on the target's box
             assert sk.arrows[0] == (*sk.points[0], *sk.star_points[0])
-            assert all(
-                float(v).is_integer() for v in sk.boxes[0] + sk.boxes[1] + sk.points[0] + sk.star_points[0]
-            )
-            # "... to the left of B": the star sits beside B's box (left in the ego view), level with it
-            (r1, ry1, _, ry2), (sx, sy) = sk.boxes[1], sk.star_points[0]
-            assert sx < r1 and ry1 - 3 <= sy <= ry2 + 3
+            assert all(float(v).is_integer() for v in sk.boxes[0] + sk.points[0] + sk.star_points[0])
             colour, ref = (
                 s.text.split()[2],
                 s.text.split()[-2],
             )  # "place the <colour> block ... the <ref> block"
-            assert colour in s.spatial and f"{ref} block" in s.spatial.split(".")[-2]
+            assert colour in s.spatial
+            assert not any(t.format(ref=f"{ref} block") in s.spatial for t in generate._REFERENCE)
     assert not np.array_equal(episodes[0].base_rgb[0], episodes[1].base_rgb[0])  # different seeds
 
 
-def test_boundaries_and_sketch_match_the_env(episodes):
+@pytest.fixture(scope="module")
+def replay():
+    """The episodes' keys replayed through the cached compiled step: (env, records [N, steps, ...] as
+    `iter_episodes` stacks them, success steps, task variables, a `reference_box` env, and its GT records
+    of the same states), the latter from a jit of `gt_arrays` alone instead of a second rollout compile."""
+    env, _, reset, step = generate.rollout_fns(TASK, SIZE)
+    ref_env = generate.rollout_fns(TASK, SIZE, reference_box=True)[0]  # built, never compiled
+    assert ref_env.config.reference_box and not env.config.reference_box
+    ref_gt = jax.jit(jax.vmap(lambda s: sketch_gt.gt_arrays(ref_env, s)))
+    state, es = reset(generate._episode_keys(SEED, TASK, 0, N))
+    recs, refs = [], []
+    for _ in range(env.task.max_steps):
+        refs.append({f"gt_{k}": v for k, v in ref_gt(state).items() if k != "subtask"})
+        state, es, rec = step(state, es)
+        recs.append(rec)
+    stack = lambda rs: {k: np.stack([np.asarray(r[k]) for r in rs], axis=1) for k in rs[0]}  # noqa: E731
+    tvars = jax.tree.map(np.asarray, state.info["task"])
+    return env, stack(recs), np.asarray(state.info["success_step"]), tvars, ref_env, stack(refs)
+
+
+def test_boundaries_and_sketch_match_the_env(episodes, replay):
     """Replays the same keys through the cached compiled step: subtask starts = the env's subtask index
     changes, the episode ends SETTLE_STEPS after success, the sketch is the GT at the subtask start."""
-    env, _, reset, step = generate.rollout_fns(TASK, SIZE)
-    state, es = reset(generate._episode_keys(SEED, TASK, 0, N))
-    subs, gts = [], []
-    for _ in range(env.task.max_steps):
-        state, es, rec = step(state, es)
-        subs.append(np.asarray(rec["subtask"]))
-        gts.append({k[3:]: np.asarray(v) for k, v in rec.items() if k.startswith("gt_")})
-    succ = np.asarray(state.info["success_step"])
+    env, rec, succ, _, _, _ = replay
     for b, ep in enumerate(episodes):
         assert ep.num_steps == succ[b] + 1 + generate.SETTLE_STEPS
-        sub = np.array([s[b] for s in subs])
+        sub = rec["subtask"][b]
         for k, s in enumerate(ep.annotation.subtasks):
             assert s.start == int(np.argmax(sub >= k))
-            gt = generate._integer_pixels(jax.tree.map(lambda x, b=b: x[b], gts[s.start]))
+            gt = generate._integer_pixels(
+                {k[3:]: v[b, s.start] for k, v in rec.items() if k.startswith("gt_")}
+            )
             assert parse(s.sketch) == sketch_gt.to_sketch(env, gt)
         assert sub[succ[b]] == env.task.num_subtasks
+
+
+def test_reference_box_adds_the_block_the_goal_is_placed_against(episodes, replay):
+    """`reference_box`: the same episodes (rebuilt as `iter_episodes` builds them, from the reference env's
+    GT) get a second box, block B's, with the star beside it ("to the left of B"), and the spatial
+    reasoning one more sentence, naming B; everything else is the default's."""
+    _, rec, _, tvars, ref_env, ref = replay
+    rec = {**rec, **ref}  # the reference env's ground truth in place of the default's
+    for b, ep in enumerate(episodes):
+        ep_rng = np.random.default_rng([SEED, zlib.crc32(TASK.encode()), b])  # iter_episodes' own
+        two = generate._build_episode(
+            ref_env, rec, b, ep.num_steps, {k: v[b] for k, v in tvars.items()}, ep_rng
+        )
+        for k in ARRAYS:
+            np.testing.assert_array_equal(getattr(two, k), getattr(ep, k), err_msg=k)
+        assert two.language_instruction == ep.language_instruction
+        for s, r in zip(ep.annotation.subtasks, two.annotation.subtasks, strict=True):
+            assert (r.start, r.end, r.text, r.temporal) == (s.start, s.end, s.text, s.temporal)
+            one, sk = parse(s.sketch), validate(parse(r.sketch), SIZE, SIZE)
+            assert len(sk.boxes) == 2 and dataclasses.replace(sk, boxes=sk.boxes[:1]) == one
+            assert all(float(v).is_integer() for v in sk.boxes[1])
+            # "... to the left of B": the star sits beside B's box (left in the ego view), level with it
+            (r1, ry1, _, ry2), (sx, sy) = sk.boxes[1], sk.star_points[0]
+            assert sx < r1 and ry1 - 3 <= sy <= ry2 + 3
+            named = {t.format(ref=f"{s.text.split()[-2]} block") for t in generate._REFERENCE}
+            assert r.spatial.startswith(s.spatial) and r.spatial[len(s.spatial) :] in named
 
 
 def _record(sub: np.ndarray, obj: int) -> dict:
@@ -182,6 +222,21 @@ def test_cli_writes_a_readable_dataset(episodes, tmp_path, capsys):
         _same(a, b)
     with pytest.raises(SystemExit):  # exists, no --overwrite
         generate.main(args)
+
+
+def test_cli_reference_box_flag(tmp_path, monkeypatch):
+    """`--reference-box` reaches `write_generated` (and from there `rollout_fns`' env); off without it."""
+    seen = []
+
+    def fake(out, tasks, n, **kw):
+        seen.append(kw["reference_box"])
+        return {"num_episodes": 0, "num_steps": 0}, []
+
+    monkeypatch.setattr(generate, "write_generated", fake)
+    args = ["--task", TASK, "--episodes", "1", "--no-progress"]
+    assert generate.main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert generate.main([*args, "--out", str(tmp_path / "b"), "--reference-box"]) == 0
+    assert seen == [False, True]
 
 
 def test_cli_writes_tfds_rlds(episodes, tmp_path):
