@@ -2,8 +2,9 @@
 # The CPU learning run of issue 14: `mini` on place_a2b_left, stages 0, 1, (2) and 3 in a row, then closed
 # loop on 64 held-out layouts with the model's own sketches and with ground-truth ones, the open-loop
 # diagnostics and stage 1's grounding report.
-#   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7); since
-#             session 14 their sketches have a second box, the block the goal is placed against
+#   data      EPISODES noisy expert episodes (DART, --action-noise) + 32 held-out ones (seed 7); REF_BOX=1
+#             gives their sketches a second box, the block the goal is placed against (session 14;
+#             `--reference-box` for generate and the closed loop)
 #   stage 0   the vision tower pre-trained to locate the named blocks and the sketch's points
 #   stage 1   grounding / pointing / planning questions answered in text, on the frozen stage-0 tower
 #   stage 2   (S2_STEPS > 0) the reasoning-to-sketch samples alone, on S2_DATA (default: the training
@@ -22,15 +23,16 @@
 set -euo pipefail
 W=${W:-runs/cpu_a2b} EPISODES=${EPISODES:-350} PT_STEPS=${PT_STEPS:-2000} S1_STEPS=${S1_STEPS:-3000}
 STEPS=${STEPS:-2500} SHARE=${SHARE:-0.1} ENVS=${ENVS:-64} PY=${PY:-python} S2_STEPS=${S2_STEPS:-0}
+RB=(); (( ${REF_BOX:-0} )) && RB=(--reference-box)
 mkdir -p "$W"
 phase() { [ -f "$W/$1.done" ] && echo "$1: done before, skipped" && return 1; echo "[$(date +%T)] $1"; }
 fin() { touch "$W/$1.done"; }
 
 if phase data; then
   $PY -m mjx_envs.generate --task place_a2b_left --episodes "$EPISODES" --image-size 64 --out "$W/train" \
-    --action-noise 0.03 --no-progress --overwrite
+    --action-noise 0.03 --no-progress --overwrite "${RB[@]}"
   $PY -m mjx_envs.generate --task place_a2b_left --episodes 32 --seed 7 --image-size 64 --out "$W/heldout" \
-    --no-progress --overwrite
+    --no-progress --overwrite "${RB[@]}"
   fin data
 fi
 if phase stage0; then
@@ -72,7 +74,7 @@ fi
 ev() {  # $1 = row, rest = evaluate options; the same 64 held-out layouts (--seed 1000) for every row
   phase "eval_$1" || return 0
   $PY -m mjx_envs.evaluate --task place_a2b_left --policy "$W/stage3/export" --num-envs "$ENVS" --chunk 16 \
-    --seed 1000 --no-progress --out "$W/eval_$1.json" "${@:2}" | tail -n 2
+    --seed 1000 --no-progress --out "$W/eval_$1.json" "${RB[@]}" "${@:2}" | tail -n 2
   fin "eval_$1"
 }
 ev own

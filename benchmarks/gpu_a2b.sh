@@ -9,8 +9,10 @@
 # stops after stage 1 and its grounding report; S1_EXTRA / S3_EXTRA add stage-1 / stage-3 overrides (both
 # stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
-# episodes stay clean). RESUME=1 (a second call on the same warm machine) resumes both stage-3 runs from
-# their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates again;
+# episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
+# generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
+# runs from their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates
+# again;
 # stage 0 and stage 1 are reused as the first call left them.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
 # finished).
@@ -23,6 +25,7 @@ STEPS=${STEPS:-3000} ENVS=${ENVS:-128} REPLAN=${REPLAN:-3} S1_STEPS=${S1_STEPS:-
 BATCH=${BATCH:-32} ROWS=${ROWS:-full gt_upper pi0_baseline full_replan no_sketch_eval hitl_oracle}
 BUDGET=${BUDGET:-600} END=${END:-$(( BUDGET - 35 ))} TRAIN_END=${TRAIN_END:-$(( END - 195 ))}  # seconds from start
 read -ra TASKS <<< "${TASKS:-place_a2b_left place_a2b_right}"
+RB=(); (( ${REF_BOX:-0} )) && RB=(--reference-box)
 T0=$(date +%s) R=/tmp/a2b
 O=$R/o; mkdir -p $R/data $O "$OUT"
 left() { local s=$(( $1 - ($(date +%s) - T0) )); echo $(( s > 5 ? s : 5 )); }
@@ -32,9 +35,9 @@ el "data: ${TASKS[*]} x $EPISODES train + $HELDOUT held-out episodes at $SIZE px
 [ -d $R/data/train ] && el "data: reusing $R/data" || {
 for t in "${TASKS[@]}"; do
   python -m mjx_envs.generate --task $t --episodes $EPISODES --out $R/data/$t --image-size $SIZE --chunk 200 \
-    --action-noise ${NOISE:-0} --no-progress > $O/gen_$t.log 2>&1 &
+    --action-noise ${NOISE:-0} --no-progress "${RB[@]}" > $O/gen_$t.log 2>&1 &
   python -m mjx_envs.generate --task $t --episodes $HELDOUT --out $R/data/heldout_$t --image-size $SIZE \
-    --seed 7 --chunk 200 --no-progress > $O/gen_heldout_$t.log 2>&1 &
+    --seed 7 --chunk 200 --no-progress "${RB[@]}" > $O/gen_heldout_$t.log 2>&1 &
 done
 wait
 python - "$R/data" "${TASKS[@]}" <<'EOF'
@@ -96,7 +99,7 @@ wait
 el "eval: $ENVS held-out envs per task and row ($(left $END) s left; three rows + two diagnostics took about 130 s in GPU call 3, six + two did not finish in 118 s in call 5)"
 ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
-    --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${@:4}" > $O/eval_$1_$3.log 2>&1
+    --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${RB[@]}" "${@:4}" > $O/eval_$1_$3.log 2>&1
 }
 on() { [[ " $ROWS " == *" $1 "* ]]; }
 for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison on the others
