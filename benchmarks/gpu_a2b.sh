@@ -12,8 +12,7 @@
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
 # generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
 # runs from their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates
-# again;
-# stage 0 and stage 1 are reused as the first call left them.
+# again; stage 0 and stage 1 are reused as the first call left them.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
 # finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)

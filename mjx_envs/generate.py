@@ -543,7 +543,7 @@ def write_generated(
                 action_noise=action_noise,
                 reference_box=reference_box,
             )
-            log.info(st.summary())
+            log.debug(st.summary())  # the CLI prints it; callers get it returned
 
     name = name or "mjx_" + "+".join(tasks)
     if format == "rlds":
