@@ -202,6 +202,7 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "episode_length_median": float(np.median(ok_len)) if ok_len.size else None,
         "episode_lengths": [int(x) if s else None for x, s in zip(lengths, success)],
         "control_hz": 1.0 / env.dt,
+        "env_config": dataclasses.asdict(env.config),  # what was evaluated: disturbances, reference box, ...
         "backend": jax.default_backend(),
         **extra,
     }

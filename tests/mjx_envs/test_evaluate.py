@@ -29,6 +29,7 @@ def test_expert_metrics_and_video(tmp_path):
     assert m["policy"] == "expert" and m["num_envs"] == 3 and len(m["episode_lengths"]) == 3
     assert m["success_rate"] == 1.0 and m["subtask_completion"] == [1.0]
     assert m["grasp_funnel"] == dict.fromkeys(evaluate.FUNNEL, 1.0)  # the expert passes every stage
+    assert m["env_config"]["reference_box"] is False and m["env_config"]["disturb_prob"] == 0.0
     assert sorted(p.name for p in video.iterdir()) == ["place_a2b_left_env0.mp4"]
     cap = cv2.VideoCapture(str(video / "place_a2b_left_env0.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 60
