@@ -1,16 +1,22 @@
-"""Robustness and load of the policy server (`python -m sketcher_jax.serve`) on loopback.
+"""Robustness and load of the policy server (`python -m sketcher_jax.serve`) on loopback, serving one
+request at a time and batching requests of several connections into one model call.
 
-    python benchmarks/serve_bench.py [--policy DIR] [--clients 8] [--requests 200] [--max-reasoning-tokens 16]
+    python benchmarks/serve_bench.py [--variant tiny] [--policy DIR] [--clients 8] [--requests 200]
+        [--max-batch 8] [--batch-wait-ms 5] [--max-reasoning-tokens 16] [--skip-robustness]
 
-Starts the server as a subprocess (the tiny model with random weights unless --policy is given), then
-  1. robustness: sends malformed msgpack, a text frame, a non-map, missing keys, wrong shapes / dtypes /
-     state sizes, a truncated array buffer, an object dtype and an oversized frame; each must get an
-     error reply *and* the same connection must then serve a valid request; a frame over the hard limit
-     must close only its connection (code 1009) and the server must still accept new ones;
+Starts the server as a subprocess twice, with `--max-batch 1` and with `--max-batch N` (random weights
+of `--variant` unless --policy is given; the server runs on CPU unless $JAX_PLATFORMS says otherwise:
+`JAX_PLATFORMS=cuda python benchmarks/serve_bench.py --variant small` on a GPU), and on each
+  1. robustness (the batching server only): sends malformed msgpack, a text frame, a non-map, missing
+     keys, wrong shapes / dtypes / state sizes, a truncated array buffer, an object dtype and an
+     oversized frame; each must get an error reply *and* the same connection must then serve a valid
+     request; a frame over the hard limit must close only its connection (code 1009) and the server
+     must still accept new ones;
   2. load: `--clients` concurrent connections (threads) x `--requests` requests each with 64 px
-     observations; counts failures and prints p50 / p90 / p99 / max latency and requests/s, and the
-     server's own infer / queue times.
-Exits non-zero if any robustness case or any load request fails.
+     observations (the same requests for both servers); counts failures and measures requests/s,
+     p50 / p90 / p99 / max latency, the mean batch size and the server's own infer / queue times.
+Prints one table of both loads and the throughput ratio (batched / one at a time). Exits non-zero if any
+robustness case or any load request fails.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # on a GPU, leave its memory to the server
 
 from sketcher_jax.serve import pack, unpack  # noqa: E402
 
@@ -43,18 +50,21 @@ S, STATE = 64, 13
 LIMIT_MB = 1
 
 
-def make_tiny_export(path: Path) -> Path:
+def make_export(variant: str, path: Path) -> Path:
+    """A `train.export`-style directory of `variant` with random weights (its recipe's max_len)."""
     import jax
 
+    from configs.base import get_base_config
     from sketcher_jax import checkpoints
     from sketcher_jax.models import SketcherModel, get_model_config
     from sketcher_jax.text import Tokenizer
 
-    model = SketcherModel(get_model_config("tiny"))
+    model = SketcherModel(get_model_config(variant))
     checkpoints.save_export(path, model.init(jax.random.key(0)), model.config)
     (path / "assets").mkdir(exist_ok=True)
     (path / "assets" / "tokenizer.model").write_bytes(Tokenizer().serialized_model)
-    (path / "assets" / "config.json").write_text(json.dumps({"data": {"max_len": 448}}))
+    max_len = get_base_config(variant).data.max_len
+    (path / "assets" / "config.json").write_text(json.dumps({"data": {"max_len": max_len}}))
     return path
 
 
@@ -162,7 +172,7 @@ def robustness(port: int) -> bool:
 
 def load(port: int, clients: int, requests: int) -> dict:
     latencies: list[list[float]] = [[] for _ in range(clients)]
-    infer, queue_ms, failures, modes = [], [], [], []
+    infer, queue_ms, batch_sizes, failures, modes = [], [], [], [], []
     barrier = threading.Barrier(clients + 1)
 
     def client(k: int):
@@ -186,6 +196,7 @@ def load(port: int, clients: int, requests: int) -> dict:
                     infer.append(out["server_timing"]["infer_ms"])
                     modes.append(out["mode"])
                     queue_ms.append(out["server_timing"]["queue_ms"])
+                    batch_sizes.append(out["server_timing"]["batch_size"])
         except Exception as e:  # a dropped connection counts as a failure of every request it had left
             failures.extend([f"{type(e).__name__}: {e}"] * (requests - len(latencies[k])))
             if barrier.n_waiting:
@@ -210,36 +221,73 @@ def load(port: int, clients: int, requests: int) -> dict:
         "latency_ms": {q: float(np.percentile(lat, p)) for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
         | {"max": float(lat.max())},
         "modes": {m: modes.count(m) for m in sorted(set(modes))},
+        "mean_batch_size": statistics.mean(batch_sizes) if batch_sizes else None,
         "server_infer_ms_p50": statistics.median(infer) if infer else None,
         "server_queue_ms_p50": statistics.median(queue_ms) if queue_ms else None,
     }
 
 
+def table(results: list[dict]) -> str:
+    """The loads as a markdown table, then the throughput ratio of the last to the first."""
+    head = "| max_batch | requests | failures | req/s | p50 ms | p90 ms | p99 ms | max ms | mean batch |"
+    head += " server infer p50 ms | queue p50 ms |"
+    lines = [head, "|" + "---|" * head.count(" |")]
+    for r in results:
+        lat = r["latency_ms"]
+        cells = [r["max_batch"], r["requests"], r["failures"], f"{r['requests_per_s']:.1f}"]
+        cells += [f"{lat[q]:.1f}" for q in ("p50", "p90", "p99", "max")]
+        cells += [
+            f"{r['mean_batch_size']:.2f}",
+            f"{r['server_infer_ms_p50']:.1f}",
+            f"{r['server_queue_ms_p50']:.1f}",
+        ]
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
+    ratio = results[-1]["requests_per_s"] / results[0]["requests_per_s"]
+    lines.append(
+        f"\nthroughput ratio (max_batch {results[-1]['max_batch']} / {results[0]['max_batch']}): {ratio:.2f}x"
+    )
+    return "\n".join(lines)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--policy", help="export dir (default: a tiny model with random weights)")
+    p.add_argument("--variant", default="tiny", help="model size of the random-weight export (tiny, small)")
+    p.add_argument("--policy", help="export dir (default: random weights of --variant)")
     p.add_argument("--clients", type=int, default=8)
-    p.add_argument("--requests", type=int, default=200)
+    p.add_argument("--requests", type=int, default=200, help="per client")
+    p.add_argument("--max-batch", type=int, default=8, help="of the batching server")
+    p.add_argument("--batch-wait-ms", type=float, default=5.0, help="of the batching server")
     p.add_argument("--max-reasoning-tokens", type=int, default=16)
     p.add_argument("--skip-robustness", action="store_true")
     args = p.parse_args()
+    ok, results = True, []
     with tempfile.TemporaryDirectory() as tmp:
-        policy = args.policy or str(make_tiny_export(Path(tmp) / "export"))
+        policy = args.policy or str(make_export(args.variant, Path(tmp) / "export"))
         server_args = ["--policy", policy, "--max-frame-mb", str(LIMIT_MB), "--action-dim", "5"]
         server_args += ["--max-reasoning-tokens", str(args.max_reasoning_tokens)]
-        t = time.perf_counter()
-        proc, port = start_server(server_args)
-        cpu = platform.processor() or platform.machine()
-        print(f"server up in {time.perf_counter() - t:.1f} s on port {port} ({cpu}, {os.cpu_count()} cores)")
-        try:
-            ok = True if args.skip_robustness else robustness(port)
-            print(f"\nrobustness: {'PASS' if ok else 'FAIL'}")
-            result = load(port, args.clients, args.requests)
-            print("\nload:", json.dumps(result, indent=1))
-            ok &= result["failures"] == 0 and proc.poll() is None
-        finally:
-            proc.terminate()
-            proc.wait(30)
+        server_args += ["--batch-wait-ms", str(args.batch_wait_ms)]
+        for max_batch in sorted({1, args.max_batch}):
+            t = time.perf_counter()
+            proc, port = start_server([*server_args, "--max-batch", str(max_batch)])
+            cpu = platform.processor() or platform.machine()
+            print(
+                f"server (max_batch {max_batch}) up in {time.perf_counter() - t:.1f} s on port {port} "
+                f"({cpu}, {os.cpu_count()} cores)"
+            )
+            try:
+                if max_batch == args.max_batch and not args.skip_robustness:
+                    robust = robustness(port)
+                    print(f"\nrobustness: {'PASS' if robust else 'FAIL'}")
+                    ok &= robust
+                result = load(port, args.clients, args.requests) | {"max_batch": max_batch}
+                print("\nload:", json.dumps(result, indent=1))
+                ok &= result["failures"] == 0 and proc.poll() is None
+                results.append(result)
+            finally:
+                proc.terminate()
+                proc.wait(30)
+    print(f"\n{args.clients} clients x {args.requests} requests, variant {args.policy or args.variant}\n")
+    print(table(results))
     print(f"\n{'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1
 

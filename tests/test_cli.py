@@ -38,6 +38,11 @@ def run(module: str, *args: str) -> subprocess.CompletedProcess:
         ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.data.path=/nonexistent"), "no dataset at"),
         ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.batch_size=0"), "batch_size must be >= 1"),
         ("train.export", ("--workdir", "/nonexistent", "--out", "/tmp/e"), "written by train.main?"),
+        (
+            "sketcher_jax.serve",
+            ("--policy", "/nonexistent", "--max-batch", "0"),
+            "max_batch must be an integer >= 1",
+        ),
         ("mjx_envs.evaluate", ("--task", "stack_block"), "unknown task 'stack_block'"),
         ("mjx_envs.evaluate", ("--task", "stack_blocks", "--policy", "/nonexistent"), "neither"),
         (

@@ -12,7 +12,9 @@ env (normalisation, padding, chunk offsets). These numbers tell them apart (issu
              and of the greedy reasoning decoded where it does, the parse failure rate (what the agent
              rejects), the subtask text's exact-match rate, the IoU of the sketch's first box (the
              object to move) and of its second where the ground truth has one (the object the goal is
-             placed against), point / star errors (px, `data.annotate.compare_sketches`), and how
+             placed against), point / star errors (px, `data.annotate.compare_sketches`; per image axis
+             for the first point and star too: on a grid layout a reasoner can find an object's column
+             and miss its row), and how
              many of the decoded sketches are distinct (next to the same share of the ground truth):
              a reasoner that writes a few memorised templates whatever the image shows is ungrounded
              even when its errors look moderate.
@@ -180,6 +182,11 @@ def _mean(values) -> float | None:
     return float(v.mean()) if v.size else None
 
 
+def _axis_means(rows: list) -> list[float] | None:
+    """Mean |x| and |y| error of rows f32[2] (None when there are none; JSON-safe)."""
+    return np.mean(rows, axis=0).tolist() if rows else None
+
+
 def _per_dim(abs_rows: np.ndarray, units) -> dict[str, float]:
     """Mean of abs differences f32[N, A] per dim, in report units."""
     return {name: float(abs_rows[:, d].mean() * s) for d, (name, s) in enumerate(units)}
@@ -189,6 +196,7 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
     """Gate and greedy-reasoning scores at reasoning samples (see the module docstring)."""
     bor, S = policy.model.config.bor_id, policy.image_size
     reasons, failures, exact, scores, got, truths = [], 0, [], [], [], []
+    axis_errors: dict[str, list] = {"points": [], "star_points": []}  # |x|, |y| of the first of each
     boxes: tuple[list, list] = ([], [])  # IoU of the moved object's box / the reference object's, by index
     for b, rows, n in _batches(moments, batch_size):
         cache, logits, gate, _ = policy.decide(
@@ -212,6 +220,9 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
                 continue
             exact.append(r.subtask == text)
             scores.append(compare_sketches(sketch, truth))
+            for field, errors in axis_errors.items():
+                if getattr(sketch, field) and getattr(truth, field):
+                    errors.append(np.abs(np.subtract(getattr(sketch, field)[0], getattr(truth, field)[0])))
             for i, truth_box in enumerate(truth.boxes[:2]):
                 boxes[i].append(box_iou(sketch.boxes[i], truth_box) if len(sketch.boxes) > i else 0.0)
             got.append(repr(sketch))
@@ -227,6 +238,8 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
         "ref_box_iou": _mean(boxes[1]),
         "point_error_px": _mean([s.point_error for s in scores]),
         "star_error_px": _mean([s.star_error for s in scores]),
+        "point_error_xy_px": _axis_means(axis_errors["points"]),
+        "star_error_xy_px": _axis_means(axis_errors["star_points"]),
         "distinct_sketches": len(set(got)) / len(got) if got else None,
         "distinct_truth": len(set(truths)) / len(truths) if truths else None,
     }
@@ -446,13 +459,18 @@ def format_report(d: dict) -> str:
         f"{'':<18}" + "".join(f"{u:>9}" for u in units),
         *(f"{name:<18}" + "".join(num(v[u]) for u in units) for name, v in rows),
     ]
+
+    def _xy(v) -> str:  # per-axis errors, when the report has them
+        return "" if v is None else f" (x {v[0]:.1f}, y {v[1]:.1f})"
+
     r = d["reasoning"]
     ref = f"reference box IoU {num(r['ref_box_iou'], 0)}, " if r.get("ref_box_iou") is not None else ""
     lines.append(
         f"reasoning: {r['n']} samples, gate reasons {num(r['gate_reason_rate'], 0)}; "
         f"{r['decoded']} decoded: parse failures {num(r['parse_failure_rate'], 0)}, "
         f"subtask exact {num(r['subtask_exact_match'], 0)}, box IoU {num(r['box_iou'], 0)}, {ref}"
-        f"point error {num(r['point_error_px'], 0, 1)} px, star error {num(r['star_error_px'], 0, 1)} px, "
+        f"point error {num(r['point_error_px'], 0, 1)} px{_xy(r.get('point_error_xy_px'))}, "
+        f"star error {num(r['star_error_px'], 0, 1)} px{_xy(r.get('star_error_xy_px'))}, "
         f"distinct sketches {num(r.get('distinct_sketches'), 0)} "
         f"(ground truth {num(r.get('distinct_truth'), 0)})"
     )

@@ -22,7 +22,12 @@ What the export was trained with (`Policy.ablation`) shapes the agent as well: r
 are dropped from every sketch, the sketch image stays masked without it, a task-level sketch keeps the
 first one, and a policy trained without reasoning always acts.
 Envs in different modes share every call: rows that do not need a call are masked, so the model is
-compiled once per batch size and never called per env.
+compiled once per batch size and never called per env (with `batch_sizes`, once per listed size: each
+call is padded with dummy rows up to the next size, and their outputs are dropped).
+Sampling keys: with one key for the batch (`reset(..., key)`) every call draws the batch's next key;
+with one typed key per env (key[B], e.g. `jax.random.split(key, B)`) each env's stream advances only
+on the calls that sample for it (its reasoning attempts and its action chunks), so an env draws the
+same noise whether it runs alone or batched with any others (what the policy server relies on).
 """
 
 from __future__ import annotations
@@ -34,9 +39,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from sketcher_jax.agent.policy import Policy
+from sketcher_jax.models.model import keys_per_row
 from sketcher_jax.sketch import Sketch, SketchError, validate
 from sketcher_jax.text import decode_generation
 
@@ -124,7 +131,10 @@ class SketchAgent:
 
     Use: `agent.reset(instructions, rng)` once per batch of episodes, then `agent.act(base, wrist,
     state)` every control step. `agent.memory[i]` holds env i's subtask, sketch and history;
-    `agent.counts` per-env counters (`COUNTERS`), `agent.timers` wall seconds (`TIMERS`)."""
+    `agent.counts` per-env counters (`COUNTERS`), `agent.timers` wall seconds (`TIMERS`), `agent.rng`
+    the key(s) still to draw from. `batch_sizes` (sorted): pad every model call up to the smallest of
+    these sizes that holds the batch, so that a caller whose batch size varies (the policy server)
+    compiles only those sizes."""
 
     def __init__(
         self,
@@ -133,21 +143,52 @@ class SketchAgent:
         *,
         action_dim: int,
         on_sketch: SketchCallback | None = None,
+        batch_sizes: Sequence[int] | None = None,
     ):
         self.policy, self.config, self.action_dim, self.on_sketch = policy, config, int(action_dim), on_sketch
+        self.batch_sizes = tuple(batch_sizes or ())
+        if any(b < 1 for b in self.batch_sizes) or list(self.batch_sizes) != sorted(self.batch_sizes):
+            raise ValueError(f"batch_sizes must be positive and sorted, got {self.batch_sizes}")
         self.memory: list[EnvMemory] = []
         self.counts: dict[str, np.ndarray] = {}
         self.timers = dict.fromkeys(TIMERS, 0.0)
 
     def reset(self, instructions: Sequence[str], rng: jax.Array) -> None:
-        self.memory = [EnvMemory(str(text)) for text in instructions]
-        self.counts = {k: np.zeros(len(self.memory), np.int64) for k in COUNTERS}
-        self.timers = dict.fromkeys(TIMERS, 0.0)
-        self._rng = rng
+        """New episodes; `rng` is one key for the batch or one key per env (module docstring)."""
+        memory = [EnvMemory(str(text)) for text in instructions]
+        self.resume(memory, {k: np.zeros(len(memory), np.int64) for k in COUNTERS}, rng)
 
-    def _next_key(self) -> jax.Array:
-        self._rng, key = jax.random.split(self._rng)
-        return key
+    def resume(self, memory: Sequence[EnvMemory], counts: Mapping[str, np.ndarray], rng: jax.Array) -> None:
+        """Continues envs whose state is kept elsewhere (the policy server batches its sessions this
+        way): the `memory` objects are updated in place, `counts` i64[B] per counter of `COUNTERS` and
+        `rng` as in `reset`; read `counts` and `rng` back afterwards."""
+        if keys_per_row(rng) and len(rng) != len(memory):
+            raise ValueError(f"got {len(rng)} keys for {len(memory)} envs: pass one key or one per env")
+        self.memory = list(memory)
+        self.counts = {k: np.array(counts[k], np.int64) for k in COUNTERS}
+        self.timers = dict.fromkeys(TIMERS, 0.0)
+        self.rng = rng
+
+    def _next_key(self, rows: np.ndarray) -> jax.Array:
+        """The key of a call that samples for `rows`: the batch's next key, or with one key per env
+        each row's next key (only `rows` advance), padded like the call."""
+        if not keys_per_row(self.rng):
+            self.rng, key = jax.random.split(self.rng)
+            return key
+        size = self._call_size
+        streams, keys = self.policy.draw(_pad(self.rng, size), _pad(rows, size, False))
+        self.rng = streams[: len(rows)]
+        return keys
+
+    @property
+    def _call_size(self) -> int:
+        """Rows of every model call: the batch, padded up to the next of `batch_sizes`."""
+        n = len(self.memory)
+        if not self.batch_sizes:
+            return n
+        if n > self.batch_sizes[-1]:
+            raise ValueError(f"{n} envs are more than the largest of batch_sizes {self.batch_sizes}")
+        return next(b for b in self.batch_sizes if b >= n)
 
     # -- one control step ----------------------------------------------------------------------------
 
@@ -222,15 +263,16 @@ class SketchAgent:
         new chunk where the old one is used up or the env has just reasoned)."""
         p, cfg, cnt = self.policy, self.config, self.counts
         t0 = time.perf_counter()
-        batch = self._batch(base, wrist, state)
+        size = self._call_size
+        batch = {k: _pad(v, size) for k, v in self._batch(base, wrist, state).items()}
         stuck = np.array([m.streak >= cfg.max_reasoning_per_step or m.hold > 0 for m in self.memory])
-        force = need & (stuck | (not p.ablation.reasoning))
+        force = _pad(need & (stuck | (not p.ablation.reasoning)), size, True)  # dummy rows never reason
         t1 = time.perf_counter()
         cache, logits, gate, mstate = jax.block_until_ready(p.decide(p.params, batch, force))
         t2 = time.perf_counter()
         self.timers["agent_host_s"] += t1 - t0
         self.timers["prefill_s"] += t2 - t1
-        gate = np.asarray(gate)
+        gate = np.asarray(gate)[: len(need)]
         acting = need & (gate == p.model.config.boa_id)
         reasoning = need & ~acting
         cnt["decisions"] += need
@@ -243,7 +285,7 @@ class SketchAgent:
         renew = acting & np.array([m.queue is None or len(m.queue) == 0 or m.streak > 0 for m in self.memory])
         if renew.any():
             t = time.perf_counter()
-            chunk = np.asarray(p.act(p.params, cache, mstate, self._next_key()))
+            chunk = np.asarray(p.act(p.params, cache, mstate, self._next_key(renew)))[: len(renew)]
             self.timers["action_s"] += time.perf_counter() - t
             actions = p.env_actions(chunk, self.action_dim, state)
             n = self._chunk_len
@@ -261,9 +303,16 @@ class SketchAgent:
         for attempt in range(1 + cfg.retries):
             temp = np.where(pending, cfg.temperature if attempt == 0 else cfg.retry_temperature, 0.0)
             t = time.perf_counter()
-            key = self._next_key()
-            tokens, lengths = p.reason(p.params, cache, logits, key, pending, temp.astype(np.float32))
-            tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+            key, size = self._next_key(pending), self._call_size
+            tokens, lengths = p.reason(
+                p.params,
+                cache,
+                logits,
+                key,
+                _pad(pending, size, False),
+                _pad(temp.astype(np.float32), size, 0.0),
+            )
+            tokens, lengths = np.asarray(tokens)[: len(rows)], np.asarray(lengths)[: len(rows)]
             self.timers["reasoning_s"] += time.perf_counter() - t
             cnt["reasoning_tokens"] += np.where(pending, lengths, 0)
             if attempt:
@@ -332,3 +381,13 @@ class SketchAgent:
                 self.counts["hitl_rejected"][i] += 1
         self.counts["hitl_corrections"][i] += edited
         return sketch, subtask
+
+
+def _pad(x, rows: int, fill=None):
+    """`x` (numpy, or a key array) with its leading axis padded to `rows`: copies of the last row, or
+    `fill`."""
+    if rows == len(x):
+        return x
+    xp = np if isinstance(x, np.ndarray) else jnp
+    tail = xp.repeat(x[-1:], rows - len(x), 0)
+    return xp.concatenate([x, tail if fill is None else np.full_like(tail, fill)])

@@ -6,8 +6,10 @@ model inputs and model outputs to env actions.
   reason(params, cache, logits, rng, active, temperature) -> reasoning tokens i32[B, R], lengths i32[B]
   act(params, cache, state, rng) -> action chunk f32[B, H, A] (normalised model space)
 Rows that do not need a call still ride along (static shapes, no per-env model call); `reason` stops
-as soon as every *active* row emitted <EOR>. The sketch image is built exactly as in training
-(`model_inputs.model_batch` renders the sketch onto the reference view inside `decide`).
+as soon as every *active* row emitted <EOR>. `rng` is one key for the batch or one key per row
+(`models.model.keys_per_row`; each shape compiles once), drawn from per-row streams with the jitted
+`draw(streams, rows)` -> (streams advanced where rows, keys). The sketch image is built exactly as in
+training (`model_inputs.model_batch` renders the sketch onto the reference view inside `decide`).
 """
 
 from __future__ import annotations
@@ -56,9 +58,18 @@ def load_tokenizer(assets: Path, preset: str, mcfg: ModelConfig) -> Tokenizer:
     return tok
 
 
+@jax.jit
+def _draw(streams: jax.Array, rows: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per row of key[B] `streams`: its next key; streams advance only where bool[B] `rows`."""
+    pairs = jax.vmap(jax.random.split)(streams)
+    return jnp.where(rows, pairs[:, 0], streams), pairs[:, 1]
+
+
 class Policy:
     """See the module docstring. Build with `Policy.load(export_dir)` or directly from params (the
     in-training evaluation does that with the live, possibly sharded, parameters)."""
+
+    draw = staticmethod(_draw)  # jitted once for every policy (it holds no parameters)
 
     def __init__(
         self,

@@ -27,6 +27,11 @@ from sketcher_jax.models.config import ModelConfig
 from sketcher_jax.models.sketcher import ActionSketcher, prefix_lm_mask
 
 
+def keys_per_row(rng: Array) -> bool:
+    """Whether `rng` is one typed key per row (key[B]) rather than one key (typed, or raw u32[2])."""
+    return jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.ndim == 1
+
+
 @flax.struct.dataclass
 class Observation:
     """Model inputs of one step. images f32[B, N, H, W, 3] in [-1, 1] (cameras + sketch image),
@@ -247,10 +252,14 @@ class SketcherModel:
         at <EOR>. `logits` f32[B, V] are those returned by `decode_step` for the gate. `temperature`
         (a Python float or a traced f32[] / f32[B]; 0 = greedy) may change without recompiling;
         rows where `active` bool[B] is False generate nothing (the loop ends when every active row
-        stopped). Returns tokens i32[B, max_len] (pad after the stop), lengths i32[B] (incl. <EOR>),
-        the cache. The cache needs room for max_len more tokens."""
+        stopped). `rng` is one key, or one key per row (`keys_per_row`: row b samples from its own
+        stream, whatever the other rows are). Returns tokens i32[B, max_len] (pad after the stop), lengths
+        i32[B] (incl. <EOR>), the cache. The cache needs room for max_len more tokens."""
         c = self.config
         B = logits.shape[0]
+        per_row = keys_per_row(rng)
+        split = jax.vmap(jax.random.split) if per_row else jax.random.split
+        categorical = jax.vmap(jax.random.categorical) if per_row else jax.random.categorical
 
         def pick(key, lg):
             greedy = jnp.argmax(lg, axis=-1).astype(jnp.int32)
@@ -258,7 +267,7 @@ class SketcherModel:
                 return greedy
             temp = jnp.broadcast_to(jnp.asarray(temperature, jnp.float32), (B,))
             scaled = lg / jnp.maximum(temp, 1e-6)[:, None]
-            sampled = jax.random.categorical(key, scaled, axis=-1).astype(jnp.int32)
+            sampled = categorical(key, scaled).astype(jnp.int32)
             return jnp.where(temp > 0, sampled, greedy)
 
         def cond(state):
@@ -267,7 +276,8 @@ class SketcherModel:
 
         def body(state):
             step, out, done, lengths, lg, cache, key = state
-            key, sub = jax.random.split(key)
+            keys = split(key)  # key[B, 2] per row, else key[2] (or raw u32[2, 2])
+            key, sub = (keys[:, 0], keys[:, 1]) if per_row else (keys[0], keys[1])
             tok = jnp.where(done, c.pad_id, pick(sub, lg))
             out = out.at[:, step].set(tok)
             lengths = lengths + (~done)
@@ -314,12 +324,17 @@ class SketcherModel:
         num_steps: int = 10,
     ) -> Array:
         """Action chunk f32[B, H, A] by Euler integration from t=1 to 0, reusing the prefix cache
-        (which must end with the <BOA> gate). Give `rng` or explicit `noise` f32[B, H, A]."""
+        (which must end with the <BOA> gate). Give `rng` (one key, or one key per row: row b's noise
+        then depends on its key alone) or explicit `noise` f32[B, H, A]."""
         c = self.config
         if noise is None:
             if rng is None:
                 raise ValueError("sample_actions needs rng or noise")
-            noise = jax.random.normal(rng, (state.shape[0], c.action_horizon, c.action_dim), jnp.float32)
+            shape = (c.action_horizon, c.action_dim)
+            if keys_per_row(rng):
+                noise = jax.vmap(lambda key: jax.random.normal(key, shape, jnp.float32))(rng)
+            else:
+                noise = jax.random.normal(rng, (state.shape[0], *shape), jnp.float32)
         return flow.euler_integrate(
             lambda x, t: self._suffix_velocity(params, state, x, t, cache), noise, num_steps
         )

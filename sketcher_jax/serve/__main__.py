@@ -13,6 +13,10 @@ Observation keys (--obs-map, default "libero"; --obs-key SLOT=KEY overrides one 
 A key is a flat key first, else a "/"-separated path into nested maps; a true "reset" key (by default
 "reset") starts a new episode, as a new connection or a changed prompt does.
 
+Requests of several connections that arrive together (within --batch-wait-ms of the first) are served
+by one batched model call of up to --max-batch requests; each connection keeps its own episode.
+--max-batch 1 serves one request at a time.
+
 With --editor the sketch editor (live mode) is at http://HOST:PORT/editor: every proposed sketch waits for
 a person to edit and approve it (--approve-after S approves the proposal unchanged after S seconds;
 "wait" waits for ever).
@@ -54,6 +58,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--temperature", type=float, default=0.0, help="reasoning decode temperature")
     p.add_argument("--max-frame-mb", type=float, default=16.0, help="larger requests get an error reply")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--max-batch",
+        type=int,
+        default=8,
+        help="most requests served by one model call (default 8; 1: one at a time)",
+    )
+    p.add_argument(
+        "--batch-wait-ms",
+        type=float,
+        default=5.0,
+        help="how long a request waits for others to join its model call (default 5)",
+    )
     p.add_argument("--editor", action="store_true", help="serve the live sketch editor at /editor")
     p.add_argument(
         "--approve-after",
@@ -90,6 +106,8 @@ def main(argv=None) -> int:
             agent=AgentConfig(replan_every=args.replan_every, temperature=args.temperature),
             seed=args.seed,
             warmup=not args.no_warmup,
+            max_batch=args.max_batch,
+            batch_wait_ms=args.batch_wait_ms,
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

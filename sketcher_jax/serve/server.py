@@ -13,14 +13,33 @@ Protocol (what `openpi_client.WebsocketClientPolicy` expects):
         episode_step  requests served in this episode (0-based)
         counts    what this request's decision did: reasoning_calls, parse_failures, retries, fallbacks,
                   forced_actions, hitl_corrections
-        server_timing {"infer_ms", "queue_ms", "prev_total_ms" (the previous request, send included)}
+        server_timing {"infer_ms" (the model call this request was served in), "queue_ms" (from the
+                  parsed request to the start of that call, the batch wait included), "batch_size"
+                  (requests served by that call), "prev_total_ms" (the previous request, send included)}
   * a request that cannot be served gets a *text* frame "error: ..." naming the problem; the connection
     and the server stay up (openpi_client raises RuntimeError with that text).
 
-Sessions: each connection is one environment with its own agent memory (subtask, sketch, history). A
-new episode starts on connect, when the prompt changes, and when the request's reset key is true.
-Inference runs on one worker thread (the jitted calls are compiled once, for batch size 1), so
-concurrent clients are served one request at a time while the event loop keeps accepting frames.
+Sessions: each connection is one environment with its own agent memory (subtask, sketch, history),
+counters and sampling key. A new episode starts on connect, when the prompt changes, when the request's
+reset key is true, and after a failed model call.
+
+Batching: parsed requests of all connections go into one queue. One inference thread takes the first,
+waits up to `batch_wait_ms` (counted from when that request was queued, and no longer once every
+connection has a request in the batch) for up to `max_batch - 1` more, and serves them with one
+batched `SketchAgent.act_chunk` over those sessions' memories. A batch holds one request per session,
+all with base images, wrist images and states of one shape (others wait for a later batch). Model calls
+are padded with dummy rows up to a power of two (or `max_batch`): `warmup` compiles each of these sizes.
+A failed call fails every request in its batch (each session starts a new episode); a bad request fails
+alone (a malformed one before it is queued, an image-size change within an episode when its batch is
+served).
+
+Reproducibility: session k's episode e samples from key fold_in(fold_in(key(seed), k), e), and its key
+stream advances only on the model calls that sample for it, so a session draws the same keys whether its
+requests are served alone or batched with others. A request alone in its call (always, with
+`max_batch=1`) gets bitwise the reply of the one-at-a-time server; in a batch, the same row computed
+among others (at another padded size) may differ in the last float bits, so actions agree to float
+tolerance and a decoded token can only change at a near-tie of its logits. Session ids count
+connections, so a rerun must connect in the same order.
 
 HTTP: GET /healthz answers 200 with a JSON status; with an editor, /editor serves the sketch editor page
 (`sketcher_jax.editor`) and /editor/ws its websocket. With an API key, policy connections need the header
@@ -37,18 +56,23 @@ import http
 import itertools
 import json
 import logging
+import math
+import queue
+import threading
 import time
 import traceback
+from collections.abc import Sequence
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from sketcher_jax.agent import AgentConfig, Policy, SketchAgent
+from sketcher_jax.agent import COUNTERS, AgentConfig, EnvMemory, Policy, SketchAgent
 from sketcher_jax.serve.background import BackgroundServer, http_response
 from sketcher_jax.serve.protocol import (
     ObservationMap,
@@ -87,8 +111,10 @@ class ServerConfig:
       default_prompt: instruction used when a request has no prompt (None: the prompt is required).
       action_dim: env action dims returned (None: the norm stats' action dims, else the model's).
       agent: the agent's inference knobs.
-      seed: sampling seed; session k uses fold_in(key(seed), k).
-      warmup: compile the model calls before listening.
+      seed: sampling seed; session k's episode e uses fold_in(fold_in(key(seed), k), e).
+      warmup: compile the model calls (every padded batch size) before listening.
+      max_batch: most requests (of different connections) served by one model call; 1: one at a time.
+      batch_wait_ms: how long a queued request waits for others to join its batch.
     """
 
     host: str = "127.0.0.1"
@@ -102,8 +128,15 @@ class ServerConfig:
     agent: AgentConfig = AgentConfig()
     seed: int = 0
     warmup: bool = True
+    max_batch: int = 8
+    batch_wait_ms: float = 5.0
 
     def __post_init__(self):
+        if isinstance(self.max_batch, bool) or not isinstance(self.max_batch, int) or self.max_batch < 1:
+            raise ValueError(f"max_batch must be an integer >= 1 (1: no batching), got {self.max_batch!r}")
+        wait = self.batch_wait_ms
+        if isinstance(wait, bool) or not isinstance(wait, int | float) or not 0 <= wait < math.inf:
+            raise ValueError(f"batch_wait_ms must be a finite number >= 0, got {self.batch_wait_ms!r}")
         if not 0 < self.max_frame_bytes <= self.hard_frame_bytes:
             raise ValueError(
                 "need 0 < max_frame_bytes <= hard_frame_bytes, got "
@@ -112,18 +145,45 @@ class ServerConfig:
         if self.api_key is not None and not self.api_key.strip():
             raise ValueError("api_key must not be empty")
 
+    @property
+    def batch_sizes(self) -> tuple[int, ...]:
+        """The sizes model calls are padded to (and compiled for): powers of two below `max_batch`, and
+        `max_batch`."""
+        return (*(2**i for i in range(self.max_batch.bit_length()) if 2**i < self.max_batch), self.max_batch)
+
+
+class InferenceError(RuntimeError):
+    """A batched model call failed; the message (with the traceback) is each request's error reply."""
+
 
 @dataclasses.dataclass
 class Session:
-    """One connection = one environment."""
+    """One connection = one environment: what the batched agent call reads and updates for it."""
 
     id: int
-    agent: SketchAgent | None = None
+    memory: EnvMemory | None = None  # None: the next request starts a new episode
+    counts: dict[str, int] = dataclasses.field(default_factory=dict)  # agent counters of this episode
+    rng: jax.Array | None = None  # this episode's sampling key stream
     instruction: str | None = None
     image_shape: tuple[int, int] | None = None
     episode: int = -1
     step: int = 0
     requests: int = 0
+
+
+@dataclasses.dataclass
+class Pending:
+    """A parsed request waiting for its batch."""
+
+    session: Session
+    x: dict[str, Any]
+    queued: float  # time.perf_counter() when it was queued
+    reply: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
+
+    @property
+    def shapes(self) -> tuple:
+        """Requests of a batch agree on these (their arrays are stacked)."""
+        return tuple(self.x[k].shape for k in ("base", "wrist", "state"))
 
 
 class PolicyServer(BackgroundServer):
@@ -139,7 +199,8 @@ class PolicyServer(BackgroundServer):
         )
         if stats is not None and stats.action.dim != self.action_dim:
             raise ValueError(f"action_dim {self.action_dim} differs from the norm stats' {stats.action.dim}")
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sketcher-infer")
+        self._queue: queue.Queue[Pending | None] = queue.Queue()
+        self._closing = False
         self._ids = itertools.count()
         self._sessions: dict[int, Session] = {}
         self.stats = {"connections": 0, "requests": 0, "errors": 0}
@@ -163,6 +224,8 @@ class PolicyServer(BackgroundServer):
             "observation_keys": cfg.obs_map.to_dict(),
             "default_prompt": cfg.default_prompt,
             "max_frame_bytes": cfg.max_frame_bytes,
+            "max_batch": cfg.max_batch,
+            "batch_wait_ms": cfg.batch_wait_ms,
             "editor": self.editor is not None,
             "response_keys": [
                 "actions",
@@ -239,27 +302,28 @@ class PolicyServer(BackgroundServer):
 
     # -- inference (worker thread) -----------------------------------------------------------------
 
-    def _on_sketch(self, session: Session):
+    def _on_sketch(self, sessions: Sequence[Session]):
+        """The editor callback of a batch: row i is env 0 of session i (the editor shows its id)."""
         if self.editor is None:
             return None
 
         def callback(i, observation, proposed):
-            return self.editor(i, {**observation, "session": session.id, "step": session.step}, proposed)
+            s = sessions[i]
+            return self.editor(0, {**observation, "session": s.id, "step": s.step}, proposed)
 
         return callback
 
-    def infer(self, session: Session, x: dict[str, Any]) -> dict[str, Any]:
-        """One request of `session` (already parsed): a fresh decision and its chunk."""
+    def begin(self, session: Session, x: dict[str, Any]) -> None:
+        """Starts a new episode where request `x` asks for one (first request, reset key, new prompt, or
+        after a failed call); a base image of another size within an episode is a `ProtocolError`."""
         shape = x["base"].shape[:2]
-        if session.agent is None or x["reset"] or x["prompt"] != session.instruction:
-            session.agent = SketchAgent(
-                self.policy, self.config.agent, action_dim=self.action_dim, on_sketch=self._on_sketch(session)
-            )
+        if session.memory is None or x["reset"] or x["prompt"] != session.instruction:
             session.episode += 1
-            key = jax.random.fold_in(
+            session.memory = EnvMemory(x["prompt"])
+            session.counts = dict.fromkeys(COUNTERS, 0)
+            session.rng = jax.random.fold_in(
                 jax.random.fold_in(jax.random.key(self.config.seed), session.id), session.episode
             )
-            session.agent.reset([x["prompt"]], key)
             session.instruction, session.image_shape, session.step = x["prompt"], shape, 0
         elif shape != session.image_shape:
             h, w = session.image_shape
@@ -267,48 +331,130 @@ class PolicyServer(BackgroundServer):
                 f"base image is {shape[1]}x{shape[0]} but this episode started with {w}x{h} (sketches live "
                 "in its pixels): keep the size, or start a new episode with the reset key"
             )
-        agent = session.agent
-        before = {k: int(agent.counts[k][0]) for k in REQUEST_COUNTERS}
+
+    def infer(self, requests: Sequence[tuple[Session, dict[str, Any]]]) -> list[dict[str, Any]]:
+        """One fresh decision and chunk for each (session, parsed request), all in one batched agent
+        call; the sessions are distinct, `begin` has run for each and their arrays have one shape."""
+        sessions = [s for s, _ in requests]
+        agent = SketchAgent(
+            self.policy,
+            self.config.agent,
+            action_dim=self.action_dim,
+            on_sketch=self._on_sketch(sessions),
+            batch_sizes=self.config.batch_sizes,
+        )
+        counts = {k: np.array([s.counts[k] for s in sessions]) for k in COUNTERS}
+        agent.resume([s.memory for s in sessions], counts, jnp.stack([s.rng for s in sessions]))
+        inputs = {k: np.stack([x[k] for _, x in requests]) for k in ("base", "wrist", "state")}
         try:
-            chunk = agent.act_chunk(x["base"][None], x["wrist"][None], x["state"][None])
+            chunk = agent.act_chunk(inputs["base"], inputs["wrist"], inputs["state"])
         except Exception:
-            session.agent = None  # memory may be half updated: the next request starts a new episode
+            for s in sessions:
+                s.memory = None  # may be half updated: the next request starts a new episode
             raise
-        m = agent.memory[0]
-        counts = {k: int(agent.counts[k][0]) - before[k] for k in REQUEST_COUNTERS}
-        out = {
-            "actions": np.asarray(chunk[0], np.float32),
-            "mode": "reasoning" if counts["reasoning_calls"] else "action",
-            "subtask": m.subtask,
-            "sketch": None if m.sketch is None else m.sketch.to_json(),
-            "reasoning": m.reasoning,
-            "history": list(m.history),
-            "episode_step": session.step,
-            "counts": counts,
-        }
-        session.step += 1
-        return out
+        outs = []
+        for i, s in enumerate(sessions):
+            done = {k: int(agent.counts[k][i]) - s.counts[k] for k in REQUEST_COUNTERS}
+            s.counts, s.rng, m = {k: int(agent.counts[k][i]) for k in COUNTERS}, agent.rng[i], s.memory
+            outs.append(
+                {
+                    "actions": np.asarray(chunk[i], np.float32),
+                    "mode": "reasoning" if done["reasoning_calls"] else "action",
+                    "subtask": m.subtask,
+                    "sketch": None if m.sketch is None else m.sketch.to_json(),
+                    "reasoning": m.reasoning,
+                    "history": list(m.history),
+                    "episode_step": s.step,
+                    "counts": done,
+                }
+            )
+            s.step += 1
+        return outs
+
+    def _next_batch(self, held: list[Pending]) -> tuple[list[Pending], list[Pending]] | None:
+        """The next batch and the requests held for a later one (`held` first, then the queue); None
+        once `stop()` was called."""
+        first = held.pop(0) if held else self._queue.get()
+        if first is None:
+            return None
+        cfg, batch, later = self.config, [first], []
+        deadline = first.queued + cfg.batch_wait_ms / 1e3
+
+        def add(r: Pending) -> None:
+            fits = len(batch) < cfg.max_batch and r.shapes == first.shapes
+            (batch if fits and all(r.session is not b.session for b in batch) else later).append(r)
+
+        for r in held:
+            add(r)
+        # Each session has one request in flight at most: once every session's is here, none can join.
+        while len(batch) < cfg.max_batch and len(batch) + len(later) < len(self._sessions):
+            try:
+                r = self._queue.get(timeout=max(deadline - time.perf_counter(), 0))
+            except queue.Empty:
+                break
+            if r is None:
+                self._queue.put(None)  # seen again once this batch is served
+                break
+            add(r)
+        return batch, later
+
+    def _serve(self, batch: list[Pending]) -> None:
+        """Serves one batch: every request's future gets its reply or its error."""
+        t = time.perf_counter()
+        ready = []
+        for r in batch:
+            if not r.reply.set_running_or_notify_cancel():
+                continue  # its handler is gone
+            try:
+                self.begin(r.session, r.x)
+                ready.append(r)
+            except ProtocolError as e:
+                r.reply.set_exception(e)
+        if not ready:
+            return
+        try:
+            outs = self.infer([(r.session, r.x) for r in ready])
+        except Exception as e:  # a bug or a model failure: every request of the batch gets the error
+            log.exception("sessions %s: inference failed", [r.session.id for r in ready])
+            error = InferenceError(f"inference failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
+            for r in ready:
+                r.reply.set_exception(error)
+            return
+        infer_ms = (time.perf_counter() - t) * 1e3
+        for r, out in zip(ready, outs, strict=True):
+            queue_ms = (t - r.queued) * 1e3
+            out["server_timing"] = {"infer_ms": infer_ms, "queue_ms": queue_ms, "batch_size": len(ready)}
+            r.reply.set_result(out)
+
+    def _work(self) -> None:
+        """The inference thread: serves batches until `stop()` (what was queued before it included)."""
+        held: list[Pending] = []
+        while (got := self._next_batch(held)) is not None:
+            batch, held = got
+            self._serve(batch)
 
     def warmup(self) -> float:
-        """Compiles decide / reason / act for batch size 1; returns the seconds it took."""
+        """Compiles decide / reason / act / draw (one key per row) for every padded batch size; returns the
+        seconds it took."""
         t = time.perf_counter()
         p, S = self.policy, self.policy.image_size
-        img = np.zeros((1, S, S, 3), np.uint8)
-        batch = p.batch(
-            img,
-            img,
-            img,
-            np.zeros(1, bool),
-            [p.sketch_fields(None, S, S)],
-            [p.prompt("warm up", [], None)],
-            np.zeros((1, self.state_dim or 1), np.float32),
-        )
-        cache, logits, _, state = p.decide(p.params, batch, np.ones(1, bool))
-        key = jax.random.key(0)
-        jax.block_until_ready(p.act(p.params, cache, state, key))
-        jax.block_until_ready(
-            p.reason(p.params, cache, logits, key, np.zeros(1, bool), np.zeros(1, np.float32))
-        )
+        for n in self.config.batch_sizes:
+            img = np.zeros((n, S, S, 3), np.uint8)
+            batch = p.batch(
+                img,
+                img,
+                img,
+                np.zeros(n, bool),
+                [p.sketch_fields(None, S, S)] * n,
+                [p.prompt("warm up", [], None)] * n,
+                np.zeros((n, self.state_dim or 1), np.float32),
+            )
+            cache, logits, _, state = p.decide(p.params, batch, np.ones(n, bool))
+            _, keys = p.draw(jax.random.split(jax.random.key(0), n), np.ones(n, bool))  # as sessions draw
+            jax.block_until_ready(p.act(p.params, cache, state, keys))
+            jax.block_until_ready(
+                p.reason(p.params, cache, logits, keys, np.zeros(n, bool), np.zeros(n, np.float32))
+            )
         return time.perf_counter() - t
 
     # -- websocket handling ------------------------------------------------------------------------
@@ -363,7 +509,6 @@ class PolicyServer(BackgroundServer):
         session = Session(next(self._ids))
         self._sessions[session.id] = session
         self.stats["connections"] += 1
-        loop = asyncio.get_running_loop()
         prev_total = None
         try:
             await ws.send(pack(self.metadata))
@@ -376,36 +521,29 @@ class PolicyServer(BackgroundServer):
                     if len(message) > limit:
                         raise ProtocolError(f"frame of {len(message)} bytes exceeds the limit of {limit}")
                     x = self.parse_observation(unpack(message))
-                    t1 = time.perf_counter()
-                    out = await loop.run_in_executor(self._executor, self._timed_infer, session, x)
-                    out["server_timing"]["queue_ms"] = (out.pop("_start") - t1) * 1e3
+                    if self._closing:
+                        raise InferenceError("the server is stopping")
+                    pending = Pending(session, x, time.perf_counter())
+                    self._queue.put(pending)
+                    out = await asyncio.wrap_future(pending.reply)
                     if prev_total is not None:
                         out["server_timing"]["prev_total_ms"] = prev_total
                     await ws.send(pack(out))
                     self.stats["requests"] += 1
-                except ProtocolError as e:
+                except (ProtocolError, InferenceError) as e:
                     self.stats["errors"] += 1
                     await ws.send(f"error: {e}")
                 except ConnectionClosed:
                     raise
-                except Exception as e:  # a bug or a model failure: report it, keep serving
+                except Exception as e:  # a bug: report it, keep serving
                     self.stats["errors"] += 1
-                    log.exception("session %d: inference failed", session.id)
-                    await ws.send(
-                        f"error: inference failed: {type(e).__name__}: {e}\n{traceback.format_exc()}"
-                    )
+                    log.exception("session %d: request failed", session.id)
+                    await ws.send(f"error: request failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
                 prev_total = (time.perf_counter() - t0) * 1e3
         except ConnectionClosed:
             pass
         finally:
             self._sessions.pop(session.id, None)
-
-    def _timed_infer(self, session, x):
-        t = time.perf_counter()
-        out = self.infer(session, x)
-        out["server_timing"] = {"infer_ms": (time.perf_counter() - t) * 1e3}
-        out["_start"] = t
-        return out
 
     # -- running -----------------------------------------------------------------------------------
 
@@ -425,11 +563,16 @@ class PolicyServer(BackgroundServer):
             ping_timeout=60,
         ) as server:
             self.port = server.sockets[0].getsockname()[1]
+            threading.Thread(target=self._work, name="sketcher-infer", daemon=True).start()
             log.info("serving on ws://%s:%d", self.config.host, self.port)
             if self._announce:
                 print(f"sketcher-serve listening on ws://{self.config.host}:{self.port}", flush=True)
             self._ready.set()
-            await self._stop.wait()
+            try:
+                await self._stop.wait()
+            finally:  # queued requests are still served; later ones are refused (same thread)
+                self._closing = True
+                self._queue.put(None)
 
     def run(self) -> None:
         """Serves until interrupted, printing "sketcher-serve listening on ws://HOST:PORT" when ready."""
@@ -443,7 +586,3 @@ class PolicyServer(BackgroundServer):
         if self.config.warmup:
             self.warmup()
         return super().start(timeout)
-
-    def stop(self) -> None:
-        super().stop()
-        self._executor.shutdown(wait=False, cancel_futures=True)

@@ -162,6 +162,7 @@ def test_reasoning_scores(setup):
     assert good["parse_failure_rate"] == 0.0 and good["subtask_exact_match"] == 1.0
     assert good["box_iou"] == pytest.approx(1.0) and good["point_error_px"] == pytest.approx(0.0, abs=1e-6)
     assert good["star_error_px"] == pytest.approx(0.0, abs=1e-6)
+    assert good["point_error_xy_px"] == good["star_error_xy_px"] == pytest.approx([0.0, 0.0], abs=1e-6)
     assert good["ref_box_iou"] is None  # one-box sketches: no reference object
     assert good["distinct_sketches"] == good["distinct_truth"] > 1 / n
     # one memorised sketch whatever the frame: parsed, but only 1 of n distinct
@@ -169,11 +170,15 @@ def test_reasoning_scores(setup):
     assert same["reasoning"]["parse_failure_rate"] == 0.0
     assert same["reasoning"]["distinct_sketches"] == pytest.approx(1 / n)
     assert "distinct sketches" in format_report(same)
+    for name in ("point", "star"):  # per axis: each <= the Euclidean error <= their sum
+        (ex, ey), e = same["reasoning"][f"{name}_error_xy_px"], same["reasoning"][f"{name}_error_px"]
+        assert max(ex, ey) <= e + 1e-6 and ex + ey >= e - 1e-6
     bad = open_loop_report(
         scripted(policy, ["Subtask: wave."] * n), episodes, num_samples=n, batch_size=BATCH
     )
     r = bad["reasoning"]
     assert r["parse_failure_rate"] == 1.0 and r["subtask_exact_match"] == 0.0 and r["box_iou"] is None
+    assert r["point_error_xy_px"] is None and "point error - px," in format_report(bad)
 
 
 def test_reasoning_scores_each_box_by_its_role(setup):

@@ -1,4 +1,5 @@
-"""Shared fixtures of the serving tests: a tiny export (random weights) and an in-process server."""
+"""Shared fixtures of the serving tests: a tiny export (random weights) and its policy (one for the
+session, so that every in-process server reuses its compiled calls)."""
 
 import json
 
@@ -6,6 +7,7 @@ import jax
 import pytest
 
 from sketcher_jax import checkpoints
+from sketcher_jax.agent import Policy
 from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.text import Tokenizer
 
@@ -24,3 +26,8 @@ def make_tiny_export(path):
 @pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory):
     return make_tiny_export(tmp_path_factory.mktemp("serve") / "export")
+
+
+@pytest.fixture(scope="session")
+def policy(tiny_export):
+    return Policy.load(tiny_export, max_reasoning_tokens=24)

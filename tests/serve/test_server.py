@@ -2,7 +2,6 @@
 keys, and robustness: every bad request gets an error reply naming the problem and the server (and the
 connection) keep serving. The real openpi client is exercised in test_openpi_client.py."""
 
-import contextlib
 import json
 import re
 import urllib.error
@@ -14,7 +13,6 @@ import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from sketcher_jax.agent import Policy
 from sketcher_jax.serve import (
     PRESETS,
     ObservationMap,
@@ -26,46 +24,19 @@ from sketcher_jax.serve import (
     unpack,
 )
 from sketcher_jax.serve.protocol import image, lookup
+from tests.serve._client import MAX_BATCH, S, client, obs, request
 
-S = 64
 LIMIT = 1 << 20
 
 
 @pytest.fixture(scope="module")
-def policy(tiny_export):
-    return Policy.load(tiny_export, max_reasoning_tokens=24)
-
-
-@pytest.fixture(scope="module")
 def server(policy):
-    cfg = ServerConfig(port=0, action_dim=5, max_frame_bytes=LIMIT, hard_frame_bytes=4 * LIMIT)
+    cfg = ServerConfig(
+        port=0, action_dim=5, max_frame_bytes=LIMIT, hard_frame_bytes=4 * LIMIT, max_batch=MAX_BATCH
+    )
     srv = PolicyServer(policy, cfg).start()
     yield srv
     srv.stop()
-
-
-def obs(seed=0, **changes):
-    rng = np.random.default_rng(seed)
-    o = {
-        "observation/image": rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
-        "observation/wrist_image": rng.integers(0, 255, (S, S, 3), dtype=np.uint8),
-        "observation/state": np.zeros(13, np.float32),
-        "prompt": "stack the red block on the blue block",
-    }
-    o.update(changes)
-    return {k: v for k, v in o.items() if v is not None}
-
-
-@contextlib.contextmanager
-def client(server):
-    with connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None) as ws:
-        yield ws, unpack(ws.recv())
-
-
-def request(ws, frame):
-    ws.send(frame if isinstance(frame, bytes | str) else pack(frame))
-    reply = ws.recv(timeout=120)
-    return reply if isinstance(reply, str) else unpack(reply)
 
 
 # -- wire format and keys (no server) -----------------------------------------------------------------
