@@ -29,6 +29,9 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.init_from = ""  # params-only export of the previous stage (or an imported pi0 checkpoint)
     c.tokenizer = ""  # SentencePiece model file; empty: the built-in tokenizer
     c.tokenizer_preset = "auto"  # "paligemma": gate tokens on ids 257020-257022 (PALIGEMMA_SPECIAL)
+    # N > 0: each integer 0..N-1 (pixel coordinates) is one token, after the tokenizer's pieces (new
+    # embedding rows; an `init_from` export with fewer rows gets freshly initialised ones)
+    c.tokenizer_numbers = 0
 
     c.model = ml_collections.ConfigDict()
     c.model.variant = variant  # sketcher_jax.models.VARIANTS

@@ -37,6 +37,11 @@ def run(module: str, *args: str) -> subprocess.CompletedProcess:
         ("train.main", TINY, "--workdir is required"),
         ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.data.path=/nonexistent"), "no dataset at"),
         ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.batch_size=0"), "batch_size must be >= 1"),
+        (
+            "train.main",
+            (*TINY, "--workdir", "/tmp/w", "--config.tokenizer_numbers=-1"),
+            "tokenizer_numbers must be an int >= 0",
+        ),
         ("train.export", ("--workdir", "/nonexistent", "--out", "/tmp/e"), "written by train.main?"),
         (
             "sketcher_jax.serve",

@@ -84,6 +84,9 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
         )
     if cfg.tokenizer_preset not in ("auto", "paligemma"):
         raise ConfigError(f"tokenizer_preset must be 'auto' or 'paligemma', got {cfg.tokenizer_preset!r}")
+    numbers = cfg.get("tokenizer_numbers", 0)
+    if isinstance(numbers, bool) or not isinstance(numbers, int) or numbers < 0:
+        raise ConfigError(f"tokenizer_numbers must be an int >= 0 (0: digits as pieces), got {numbers!r}")
     if cfg.model.num_images != 3:
         raise ConfigError("model.num_images must be 3 (base, wrist, sketch image) for the built-in data")
     if cfg.stage not in (1, 2, 3):
@@ -104,6 +107,36 @@ def validate(cfg: ml_collections.ConfigDict, mesh: jax.sharding.Mesh) -> None:
 # -- state and update -------------------------------------------------------------------------------------
 
 
+EMBEDDING = "llm/input_embedding"
+
+
+def load_init(cfg: ml_collections.ConfigDict, model: SketcherModel, param_sh) -> dict:
+    """`init_from`'s params for this run's model. An export with fewer embedding rows (this run adds
+    number tokens, `tokenizer_numbers`) gets the missing rows drawn like its own (normal, their std);
+    any other difference in sizes is a ConfigError naming the leaves."""
+    params, _, _ = checkpoints.load_export(cfg.init_from, shardings=param_sh)
+    got = checkpoints.flatten(params)
+    want = checkpoints.expected_params(model.config)
+    old, new = got[EMBEDDING].shape, want[EMBEDDING].shape
+    if old != new and old[0] < new[0] and old[1:] == new[1:]:
+        rows = jax.random.normal(jax.random.key(cfg.seed), (new[0] - old[0], *old[1:]), got[EMBEDDING].dtype)
+        grown = jnp.concatenate([got[EMBEDDING], rows * jnp.std(got[EMBEDDING])])
+        got[EMBEDDING] = jax.device_put(grown, checkpoints.flatten(param_sh)[EMBEDDING])
+        log.info("init_from: %d new embedding rows (vocabulary %d -> %d)", new[0] - old[0], old[0], new[0])
+    bad = [
+        f"{p} {tuple(got[p].shape) if p in got else 'missing'} vs {tuple(w.shape)}"
+        for p, w in want.items()
+        if p not in got or got[p].shape != w.shape
+    ]
+    if bad:
+        raise ConfigError(
+            f"init_from {cfg.init_from}: the export's sizes differ from this run's model (export vs run): "
+            + "; ".join(bad[:4])
+            + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+        )
+    return checkpoints.unflatten(got)
+
+
 def make_state(
     cfg: ml_collections.ConfigDict,
     model: SketcherModel,
@@ -114,7 +147,7 @@ def make_state(
     logically sharded, Adam moments following them, scalars replicated."""
     param_sh = sharding.logical_sharding(model.abstract_params(), mesh)
     if cfg.init_from:
-        params, _, _ = checkpoints.load_export(cfg.init_from, shardings=param_sh)
+        params = load_init(cfg, model, param_sh)
     else:
         params = jax.jit(model.init, out_shardings=param_sh)(jax.random.key(cfg.seed))
     opt_sh = sharding.optimizer_sharding(tx, jax.eval_shape(tx.init, params), param_sh, mesh)

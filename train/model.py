@@ -35,8 +35,9 @@ def model_config(cfg: ml_collections.ConfigDict, tokenizer: Tokenizer) -> ModelC
 
 def make_model(cfg: ml_collections.ConfigDict) -> tuple[Tokenizer, SketcherModel]:
     """The run's tokenizer (built-in, a SentencePiece file, or PaliGemma's) and model."""
+    numbers = cfg.get("tokenizer_numbers", 0)
     if cfg.tokenizer_preset == "paligemma":
-        tokenizer = Tokenizer.paligemma(cfg.tokenizer)
+        tokenizer = Tokenizer.paligemma(cfg.tokenizer, numbers=numbers)
     else:
-        tokenizer = Tokenizer(cfg.tokenizer or None)
+        tokenizer = Tokenizer(cfg.tokenizer or None, numbers=numbers)
     return tokenizer, SketcherModel(model_config(cfg, tokenizer))

@@ -44,13 +44,19 @@ class PolicyError(ValueError):
     """An export or its assets cannot be used as a policy (names the file and the problem)."""
 
 
-def load_tokenizer(assets: Path, preset: str, mcfg: ModelConfig) -> Tokenizer:
-    """The run's tokenizer from assets/tokenizer.model, checked against the model's special ids."""
+def load_tokenizer(assets: Path, preset: str, mcfg: ModelConfig, numbers: int = 0) -> Tokenizer:
+    """The run's tokenizer from assets/tokenizer.model (+ its `tokenizer_numbers`), checked against the
+    model's special ids and vocabulary."""
     path = assets / "tokenizer.model"
     if not path.is_file():
         raise PolicyError(f"{path} is missing: export the run with `python -m train.export`")
     special = PALIGEMMA_SPECIAL if preset == "paligemma" else None
-    tok = Tokenizer.from_serialized(path.read_bytes(), special)
+    tok = Tokenizer.from_serialized(path.read_bytes(), special, numbers=numbers)
+    if tok.vocab_size > mcfg.vocab_size:
+        raise PolicyError(
+            f"{path}: the tokenizer has {tok.vocab_size} ids ({tok.numbers} number tokens), more than the "
+            f"model's vocab_size {mcfg.vocab_size}"
+        )
     got = (tok.bor_id, tok.eor_id, tok.boa_id, tok.pad_id)
     want = (mcfg.bor_id, mcfg.eor_id, mcfg.boa_id, mcfg.pad_id)
     if got != want:
@@ -131,7 +137,9 @@ class Policy:
             max_len = cfg.get("data", {}).get("max_len")
             if max_len is None:
                 raise PolicyError(f"{cfg_file} gives no data.max_len; pass max_len= explicitly")
-        tokenizer = load_tokenizer(assets, cfg.get("tokenizer_preset", "auto"), mcfg)
+        tokenizer = load_tokenizer(
+            assets, cfg.get("tokenizer_preset", "auto"), mcfg, cfg.get("tokenizer_numbers", 0)
+        )
         stats_file = assets / "norm_stats.json"
         stats = load_norm_stats(stats_file) if stats_file.is_file() else None
         kwargs.setdefault("io", PolicyIO.from_config(cfg.get("data", {})))

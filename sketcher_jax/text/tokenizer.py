@@ -15,6 +15,14 @@ their configured ids and encodes the pieces between them with sentencepiece, so 
 and never merged with its neighbours. pad/bos/eos are never read from text (use `add_bos`/`add_eos`);
 `decode` drops them unless `skip_special=False`.
 
+Number tokens (`numbers=N`, config `tokenizer_numbers`; off by default): every integer 0..N-1 written in
+canonical form (no leading zero, not part of a longer digit run) is one token, with the ids after the
+SentencePiece vocabulary (`vocab_size` = pieces + N); other digit runs stay per-digit pieces. Why: with
+one token per digit, a coordinate is two decisions, and objects whose y differ by one grid row (e.g. box
+tops at y = 22 and 29) share the first one, so the row is picked at the second digit (RESULTS, session
+17). One token per integer makes the coordinate one choice among pixel values, like PaliGemma's
+location tokens. Text round-trips exactly with or without them.
+
 Round trip: for models with byte fallback (the built-in one and PaliGemma's) and identity normalisation,
 `decode(encode(s)) == s` for every str `s`. SentencePiece itself reads U+2581 ("▁") as a space; `encode`
 therefore writes that one character as its three UTF-8 byte pieces so it survives the round trip.
@@ -42,6 +50,7 @@ CONTROL_STRINGS = {"pad": "<pad>", "bos": "<bos>", "eos": "<eos>"}
 BUILTIN_MODEL = "sketcher_sp.model"
 PALIGEMMA_VOCAB_SIZE = 257_152
 _WHITESPACE_META = "\u2581"
+_DIGITS = re.compile("([0-9]+)")  # not \\d: Unicode digits stay ordinary text
 
 
 class TokenizerError(ValueError):
@@ -135,12 +144,19 @@ class Tokenizer:
       special: the special-token ids. None means `BUILTIN_SPECIAL` for the built-in model; for another
         file, pad/bos/eos come from the model and <BOR>/<EOR>/<BOA> from pieces of those names (an error
         if the model has none, pass `special=` then).
+      numbers: N > 0 makes each integer 0..N-1 one token (ids `pieces + k`; see the module docstring).
 
-    Attributes: `vocab_size`, `special`, and `pad_id`, `bos_id`, `eos_id`, `unk_id`, `bor_id`, `eor_id`,
-    `boa_id`.
+    Attributes: `vocab_size`, `special`, `numbers`, and `pad_id`, `bos_id`, `eos_id`, `unk_id`, `bor_id`,
+    `eor_id`, `boa_id`.
     """
 
-    def __init__(self, model_path: str | os.PathLike | None = None, special: SpecialTokens | None = None):
+    def __init__(
+        self,
+        model_path: str | os.PathLike | None = None,
+        special: SpecialTokens | None = None,
+        *,
+        numbers: int = 0,
+    ):
         if model_path is None:
             where = f"built-in model {BUILTIN_MODEL}"
             data = builtin_model_bytes()
@@ -150,31 +166,37 @@ class Tokenizer:
                 raise FileNotFoundError(f"SentencePiece model file not found: {where}")
             with open(where, "rb") as f:
                 data = f.read()
-        self._init(data, where, special, builtin=model_path is None)
+        self._init(data, where, special, builtin=model_path is None, numbers=numbers)
         self.model_path = None if model_path is None else where
 
     @classmethod
     def paligemma(
-        cls, model_path: str | os.PathLike, special: SpecialTokens = PALIGEMMA_SPECIAL
+        cls, model_path: str | os.PathLike, special: SpecialTokens = PALIGEMMA_SPECIAL, *, numbers: int = 0
     ) -> Tokenizer:
         """PaliGemma's tokenizer (e.g. `paligemma_tokenizer.model`) with the Action-Sketcher mapping."""
-        tok = cls(model_path, special=special)
-        if tok.vocab_size != PALIGEMMA_VOCAB_SIZE:
+        tok = cls(model_path, special=special, numbers=numbers)
+        if tok.pieces != PALIGEMMA_VOCAB_SIZE:
             raise TokenizerError(
                 f"{model_path}: expected PaliGemma's {PALIGEMMA_VOCAB_SIZE}-piece vocabulary, "
-                f"got {tok.vocab_size}; use Tokenizer(path, special=...) for other models"
+                f"got {tok.pieces}; use Tokenizer(path, special=...) for other models"
             )
         return tok
 
     @classmethod
-    def from_serialized(cls, data: bytes, special: SpecialTokens | None = None) -> Tokenizer:
+    def from_serialized(
+        cls, data: bytes, special: SpecialTokens | None = None, *, numbers: int = 0
+    ) -> Tokenizer:
         """A tokenizer from serialized model bytes (e.g. from a checkpoint)."""
         tok = cls.__new__(cls)
-        tok._init(bytes(data), "serialized SentencePiece model", special, builtin=False)
+        tok._init(bytes(data), "serialized SentencePiece model", special, builtin=False, numbers=numbers)
         tok.model_path = None
         return tok
 
-    def _init(self, data: bytes, where: str, special: SpecialTokens | None, builtin: bool) -> None:
+    def _init(
+        self, data: bytes, where: str, special: SpecialTokens | None, builtin: bool, numbers: int = 0
+    ) -> None:
+        if isinstance(numbers, bool) or not isinstance(numbers, int | np.integer) or numbers < 0:
+            raise ValueError(f"numbers must be an int >= 0 (integers with one token each), got {numbers!r}")
         sp = _load_processor(data, where)
         if special is None:
             special = BUILTIN_SPECIAL if builtin else _infer_special(sp, where)
@@ -185,7 +207,9 @@ class Tokenizer:
         self._data = data
         self._where = where
         self.special = special
-        self.vocab_size: int = sp.GetPieceSize()
+        self.pieces: int = sp.GetPieceSize()  # SentencePiece's own ids; number tokens follow them
+        self.numbers: int = int(numbers)
+        self.vocab_size: int = self.pieces + self.numbers
         self.pad_id, self.bos_id, self.eos_id = special.pad, special.bos, special.eos
         self.bor_id, self.eor_id, self.boa_id = special.bor, special.eor, special.boa
         self.unk_id: int = sp.unk_id()
@@ -215,6 +239,17 @@ class Tokenizer:
         return ids
 
     def _encode_plain(self, text: str) -> list[int]:
+        if not self.numbers:
+            return self._encode_pieces(text)
+        ids: list[int] = []
+        for i, part in enumerate(_DIGITS.split(text)):
+            if i % 2 and (part == "0" or part[0] != "0") and int(part) < self.numbers:
+                ids.append(self.pieces + int(part))
+            elif part:
+                ids.extend(self._encode_pieces(part))
+        return ids
+
+    def _encode_pieces(self, text: str) -> list[int]:
         if self._meta_ids is None or _WHITESPACE_META not in text:
             return self._sp.EncodeAsIds(text)
         ids: list[int] = []
@@ -244,7 +279,7 @@ class Tokenizer:
         for i in arr.reshape(-1).tolist():
             if not 0 <= i < self.vocab_size:
                 raise ValueError(f"token id {i} out of range for a vocabulary of {self.vocab_size}")
-            text = self._id_to_text.get(i)
+            text = self._id_to_text.get(i) if i < self.pieces else str(i - self.pieces)
             control = self._control.get(i)
             if text is None and control is None:
                 run.append(i)
@@ -261,7 +296,10 @@ class Tokenizer:
 
     def id_to_piece(self, i: int) -> str:
         """The vocabulary piece of id `i` (the special's string for <BOR>/<EOR>/<BOA>)."""
-        return self._id_to_text.get(int(i)) or self._sp.IdToPiece(int(i))
+        i = int(i)
+        if i >= self.pieces:
+            return str(i - self.pieces)
+        return self._id_to_text.get(i) or self._sp.IdToPiece(i)
 
     # -- misc ---------------------------------------------------------------------------------------
 
@@ -274,14 +312,22 @@ class Tokenizer:
         return self.vocab_size
 
     def __repr__(self) -> str:
-        return f"Tokenizer({self._where!r}, vocab_size={self.vocab_size}, special={self.special})"
+        numbers = f", numbers={self.numbers}" if self.numbers else ""
+        return f"Tokenizer({self._where!r}, vocab_size={self.vocab_size}, special={self.special}{numbers})"
 
     def __getstate__(self) -> Mapping:
         # SentencePieceProcessor is rebuilt from the model bytes (for multiprocess data loaders).
-        return {"data": self._data, "where": self._where, "special": self.special, "path": self.model_path}
+        return {
+            "data": self._data,
+            "where": self._where,
+            "special": self.special,
+            "path": self.model_path,
+            "numbers": self.numbers,
+        }
 
     def __setstate__(self, state: Mapping) -> None:
-        self._init(state["data"], state["where"], state["special"], builtin=False)
+        numbers = state.get("numbers", 0)
+        self._init(state["data"], state["where"], state["special"], builtin=False, numbers=numbers)
         self.model_path = state["path"]
 
 

@@ -187,6 +187,53 @@ def test_pickle(tok):
     assert again.encode("put it<BOA>") == tok.encode("put it<BOA>")
 
 
+# -- number tokens ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def num_tok() -> Tokenizer:
+    return Tokenizer(numbers=128)
+
+
+def test_number_tokens_one_id_per_integer(tok, num_tok):
+    assert num_tok.pieces == tok.vocab_size and num_tok.vocab_size == tok.vocab_size + 128
+    text = '{"bbox": [[45, 29, 53, 36]], "point": [[0, 127]]}'
+    ids = num_tok.encode(text)
+    numbers = [i - num_tok.pieces for i in ids if i >= num_tok.pieces]
+    assert numbers == [45, 29, 53, 36, 0, 127]
+    assert num_tok.decode(ids) == text
+    assert [num_tok.id_to_piece(num_tok.pieces + k) for k in (0, 45)] == ["0", "45"]
+    # The rest of the text tokenizes as without number tokens.
+    pieces = [i for i in tok.encode(text) if not tok.id_to_piece(i).isdigit()]
+    assert [i for i in ids if i < num_tok.pieces] == pieces
+
+
+def test_number_tokens_leave_other_digit_runs_to_pieces(tok, num_tok):
+    # beyond the range, with a leading zero, or Unicode digits: per-digit pieces, as before
+    for text in ("128", "1234", "007", "05", "\u0663\u0664"):
+        assert num_tok.encode(text) == tok.encode(text), text
+    assert num_tok.encode("12.5") == [num_tok.pieces + 12, *tok.encode("."), num_tok.pieces + 5]
+    assert num_tok.encode("<BOR>7<EOR>") == [4, num_tok.pieces + 7, 5]
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.one_of(st.text(max_size=12), st.integers(0, 300).map(str), _specials), max_size=10))
+def test_number_tokens_round_trip(num_tok, parts):
+    text = "".join(parts)
+    ids = num_tok.encode(text)
+    assert num_tok.decode(ids) == text
+    assert all(0 <= i < num_tok.vocab_size for i in ids)
+
+
+def test_number_tokens_pickle_and_bad_values(num_tok):
+    again = pickle.loads(pickle.dumps(num_tok))
+    assert again.numbers == 128 and again.encode("x 99") == num_tok.encode("x 99")
+    assert Tokenizer.from_serialized(num_tok.serialized_model, numbers=128).vocab_size == num_tok.vocab_size
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="numbers must be an int >= 0"):
+            Tokenizer(numbers=bad)
+
+
 # -- other vocabularies -----------------------------------------------------------------------------
 
 

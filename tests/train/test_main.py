@@ -258,6 +258,45 @@ def test_init_from_an_export_and_stop_event(dataset, reference, tmp_path):
     assert first < 0.8 * ref[1], (first, ref[1], ref[STEPS])
 
 
+def test_init_from_an_export_adds_number_tokens(dataset, reference, tmp_path):
+    """`tokenizer_numbers` on a run started from an export without them: the export's embedding rows are
+    kept, the new rows drawn, one step trains, and the run's export loads as a policy whose tokenizer has
+    the number tokens. An export whose sizes differ otherwise is refused by name."""
+    import threading
+
+    import jax
+
+    from sketcher_jax import checkpoints
+    from sketcher_jax.agent import Policy
+    from sketcher_jax.models import SketcherModel
+    from train.export import export
+    from train.input import ConfigError
+    from train.main import load_init
+    from train.model import make_model
+
+    out = export(reference[0], tmp_path / "export")
+    old = checkpoints.flatten(checkpoints.load_export(out)[0])["llm/input_embedding"]
+    cfg = config(dataset, init_from=str(out), num_train_steps=5, tokenizer_numbers=16)
+    _, model = make_model(cfg)
+    one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    shardings = checkpoints.unflatten(dict.fromkeys(checkpoints.expected_params(model.config), one))
+    grown = checkpoints.flatten(load_init(cfg, model, shardings))["llm/input_embedding"]
+    assert grown.shape == (old.shape[0] + 16, old.shape[1])
+    np.testing.assert_array_equal(np.asarray(grown[: old.shape[0]]), np.asarray(old))
+    assert 0.5 < float(np.std(np.asarray(grown[old.shape[0] :])) / np.std(np.asarray(old))) < 2
+
+    smaller = SketcherModel(model.config.replace(vocab_size=old.shape[0] - 24))
+    with pytest.raises(ConfigError, match="input_embedding"):
+        load_init(cfg, smaller, shardings)
+
+    stop = threading.Event()
+    stop.set()
+    train(cfg, tmp_path / "run", stop)
+    policy = Policy.load(export(tmp_path / "run", tmp_path / "run_export"))
+    assert policy.tokenizer.numbers == 16 and policy.model.config.vocab_size == old.shape[0] + 16
+    assert policy.tokenizer.encode("7") == [policy.tokenizer.pieces + 7]
+
+
 def test_export_cli_is_quiet_unless_asked(reference, tmp_path):
     """Orbax's and absl's INFO lines stay out of a CLI's output unless --verbosity=1 asks for them."""
 
