@@ -106,17 +106,23 @@ def _time(fn, *args, reps: int = 3) -> float:
     return best
 
 
-def batched_data(mj_model: mujoco.MjModel, n: int, seed: int = 0, scale: float = 0.02):
+def batched_data(mj_model: mujoco.MjModel, n: int, seed: int = 0, scale: float = 0.02, host_max: int = 256):
     """n stacked mjx.Data with randomised qpos (so every env renders a different view), kinematics done.
 
-    Forward kinematics runs in C MuJoCo on the host (no JAX compile); each data is put on device and the n
-    are stacked along a new leading axis.
+    Up to `host_max` envs, forward kinematics runs in C MuJoCo on the host (no JAX compile) and the n datas
+    are stacked; beyond, one jitted `vmap(mjx.forward)` does it on the device (per-env host puts cost about
+    14 ms each, minutes at 16k envs).
     """
     rng = np.random.default_rng(seed)
+    qpos = mj_model.qpos0 + scale * rng.normal(size=(n, mj_model.nq))
+    if n > host_max:
+        mx, d0 = mjx.put_model(mj_model), mjx.put_data(mj_model, mujoco.MjData(mj_model))
+        forward = jax.jit(jax.vmap(lambda q: mjx.forward(mx, d0.replace(qpos=q))))
+        return forward(jnp.asarray(qpos, d0.qpos.dtype))
     datas = []
-    for _ in range(n):
+    for q in qpos:
         d = mujoco.MjData(mj_model)
-        d.qpos[:] = mj_model.qpos0 + scale * rng.normal(size=mj_model.nq)
+        d.qpos[:] = q
         mujoco.mj_forward(mj_model, d)
         datas.append(mjx.put_data(mj_model, d))
     return jax.tree.map(lambda *x: jnp.stack(x), *datas)
