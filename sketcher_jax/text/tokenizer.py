@@ -19,9 +19,10 @@ Number tokens (`numbers=N`, config `tokenizer_numbers`; off by default): every i
 canonical form (no leading zero, not part of a longer digit run) is one token, with the ids after the
 SentencePiece vocabulary (`vocab_size` = pieces + N); other digit runs stay per-digit pieces. Why: with
 one token per digit, a coordinate is two decisions, and objects whose y differ by one grid row (e.g. box
-tops at y = 22 and 29) share the first one, so the row is picked at the second digit (RESULTS, session
-17). One token per integer makes the coordinate one choice among pixel values, like PaliGemma's
-location tokens. Text round-trips exactly with or without them.
+tops at y = 22 and 29) share the first one, so the row is picked at the second digit. One token per
+integer makes the coordinate one choice among pixel values, like PaliGemma's location tokens (measured in
+RESULTS, session 17: it fixes the rows of stage-1 box answers, not yet the sketch's at CPU scale). Text
+round-trips exactly with or without them.
 
 Round trip: for models with byte fallback (the built-in one and PaliGemma's) and identity normalisation,
 `decode(encode(s)) == s` for every str `s`. SentencePiece itself reads U+2581 ("▁") as a space; `encode`
@@ -50,7 +51,7 @@ CONTROL_STRINGS = {"pad": "<pad>", "bos": "<bos>", "eos": "<eos>"}
 BUILTIN_MODEL = "sketcher_sp.model"
 PALIGEMMA_VOCAB_SIZE = 257_152
 _WHITESPACE_META = "\u2581"
-_DIGITS = re.compile("([0-9]+)")  # not \\d: Unicode digits stay ordinary text
+_DIGITS = re.compile("([0-9]+)")  # not \d: Unicode digits stay ordinary text
 
 
 class TokenizerError(ValueError):
