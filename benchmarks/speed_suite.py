@@ -42,35 +42,28 @@ ORDER = ("train", "agent", "serve", "mjx")  # MJX last: it is the likeliest to r
 WEIGHTS = {"train": 140, "agent": 120, "serve": 110, "mjx": 140}  # shares of the budget, in seconds at 510
 
 
+# Per-row settings: (field, GPU run, CPU smoke run); --train-micro / --mjx-envs override micro / envs.
+SIZES = (
+    ("variant", "pi0", "tiny"),
+    ("micro", "32", "4"),
+    ("global_batch", 32, 4),
+    ("train_iters", 3, 1),
+    ("agent_batches", (1, 64), (1, 8)),
+    ("agent_iters", 3, 2),
+    ("serve_variant", "small", "tiny"),
+    ("serve_requests", 100, 5),
+    ("envs", "1024,4096,16384", "8,16"),
+    ("steps", 10, 5),
+    ("chunk", 1024, 8),
+)
+
+
 def sizes(smoke: bool, args: argparse.Namespace) -> dict:
     """Per-row settings of the GPU run or the CPU smoke run."""
-    if smoke:
-        return dict(
-            variant="tiny",
-            micro=args.train_micro or "4",
-            global_batch=4,
-            train_iters=1,
-            agent_batches=(1, 8),
-            agent_iters=2,
-            serve_variant="tiny",
-            serve_requests=5,
-            envs=args.mjx_envs or "8,16",
-            steps=5,
-            chunk=8,
-        )
-    return dict(
-        variant="pi0",
-        micro=args.train_micro or "32",
-        global_batch=32,
-        train_iters=3,
-        agent_batches=(1, 64),
-        agent_iters=3,
-        serve_variant="small",
-        serve_requests=100,
-        envs=args.mjx_envs or "1024,4096,16384",
-        steps=10,
-        chunk=1024,
-    )
+    s = {field: small if smoke else full for field, full, small in SIZES}
+    s["micro"] = args.train_micro or s["micro"]
+    s["envs"] = args.mjx_envs or s["envs"]
+    return s
 
 
 def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], dict[str, str]]]:
