@@ -258,6 +258,15 @@ class TabletopEnv:
 
     def step(self, state: State, action: jax.Array) -> State:
         """Advance one control step (n_substeps physics steps) with absolute targets f32[5]."""
+        data, disturbed = self.prepare_step(state, action)
+        data, penetration = self.physics(data)
+        return self.finish_step(state, action, data, penetration, disturbed)
+
+    # `step` in three parts: only `physics` is expensive to compile, and it depends on the scene and
+    # `n_substeps` alone, so tasks that share a scene can share its compiled program (`mjx_envs.generate`).
+
+    def prepare_step(self, state: State, action: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        """(data with the action's controls and any due disturbance applied, bool[] disturbed so far)."""
         data = state.data.replace(ctrl=self.action_to_ctrl(action))
         disturbed = state.info["disturbed"]
         if self.config.disturb_prob > 0:
@@ -268,15 +277,25 @@ class TabletopEnv:
             )
             data = self._teleport(state, data, hit)
             disturbed = disturbed | hit
+        return data, disturbed
+
+    def physics(self, data: mjx.Data) -> tuple[mjx.Data, jax.Array]:
+        """n_substeps MuJoCo steps -> (data, f32[] deepest contact penetration over the substeps)."""
 
         def substep(d, _):
             d = mjx.step(self.mjx_model, d)
             return d, self.penetration(d)
 
         data, pen = jax.lax.scan(substep, data, None, length=self.config.n_substeps)
+        return data, jnp.max(pen)
+
+    def finish_step(
+        self, state: State, action: jax.Array, data: mjx.Data, penetration: jax.Array, disturbed: jax.Array
+    ) -> State:
+        """The next State from the stepped `data`: subtask progress, success, failure, observation."""
         info = dict(state.info)
         step = state.info["step"] + 1
-        failed = self._blew_up(data, jnp.max(pen))
+        failed = self._blew_up(data, penetration)
         cond = self.task.conditions(self, data, info["task"])  # bool[S]
         released = self.finger_opening(data) > 0.6 * scene.FINGER_OPEN
         nsub = self.task.num_subtasks
@@ -395,6 +414,37 @@ class TabletopEnv:
     def num_subtasks_of(self, task_vars: dict) -> int:
         """How many subtasks one env's episode uses (<= task.num_subtasks; the rest start done)."""
         return int(np.sum(np.asarray(self.task.active_subtasks(_host(task_vars)))))
+
+
+# -- batched stepping with a shared physics compilation --------------------------------------------
+
+_PHYSICS: dict = {}  # (scene, n_substeps) -> jitted batched physics
+
+
+def batched_physics(env: TabletopEnv):
+    """jit(vmap(env.physics)), one per (scene, n_substeps): the physics is most of a step's compile time
+    and depends on neither the task nor the rest of the config, so the tasks of one scene (the block
+    tasks all share theirs) compile it once per process and batch shape."""
+    key = (env.scene_config, env.config.n_substeps)
+    if key not in _PHYSICS:
+        _PHYSICS[key] = jax.jit(jax.vmap(env.physics))
+    return _PHYSICS[key]
+
+
+def batched_step(env: TabletopEnv):
+    """step(State[B], f32[B, 5]) -> State[B], the batched `env.step` as three jitted parts, the physics
+    from `batched_physics`."""
+    prepare, physics, finish = (
+        jax.jit(jax.vmap(env.prepare_step)),
+        batched_physics(env),
+        jax.jit(jax.vmap(env.finish_step)),
+    )
+
+    def step(state: State, action: jax.Array) -> State:
+        data, disturbed = prepare(state, action)
+        return finish(state, action, *physics(data), disturbed)
+
+    return step
 
 
 def _host(tree):

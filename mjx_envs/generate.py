@@ -61,6 +61,7 @@ import numpy as np
 
 import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
+from mjx_envs.env import batched_physics
 from sketcher_jax import cli
 from sketcher_jax.data.annotate import (
     DONE_NONE_TEMPLATES,
@@ -96,13 +97,14 @@ GENERATOR_VERSION = 2  # part of the builtin dataset's cache key: bump when the 
 def rollout_fns(
     task: str, image_size: int, disturb: float = 0.0, masks: bool = False, reference_box: bool = False
 ):
-    """(env, renderer, jitted batched reset, jitted batched record-and-step), built once per process
+    """(env, renderer, jitted batched reset, batched record-and-step), built once per process
     and (task, image size, disturbance probability, masks, `EnvConfig.reference_box`). With `masks`,
     every record also holds "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic
     annotation sees; `sketcher_jax.data.agreement`). `step(state, expert_state, action_noise=0.0)`: with
     noise > 0 (m) the executed action carries the expert's injected noise (`expert.noisy`) while the
     record keeps the clean action; the noise scale is traced, so clean and noisy rollouts share one
-    compilation.
+    compilation. The step is three jitted calls: record and prepare (task-specific), the physics
+    (`mjx_envs.env.batched_physics`, compiled once for all the tasks of a scene) and the step's end.
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
@@ -131,7 +133,7 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         return s, expert.init(env, s)
 
     def step_one(s, es, action_noise):
-        """Record state t (images, proprio, GT) and the expert's action a_t, then step to t + 1."""
+        """Record state t (images, proprio, GT) and the expert's action a_t, and prepare the step to t + 1."""
         images = renderer.render(s.data)
         gt = sketch_gt.gt_arrays(env, s)
         k = env.current_subtask(s.info)
@@ -139,7 +141,8 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         prev_cmd = es.cmd
         action, es = expert.act(env, s, es)
         rng = jax.random.fold_in(s.info["rng"], NOISE_STREAM)
-        nxt = env.step(s, expert.noisy(action, prev_cmd, rng, s.info["step"], action_noise))
+        executed = expert.noisy(action, prev_cmd, rng, s.info["step"], action_noise)
+        data, disturbed = env.prepare_step(s, executed)
         rec = {
             "base_rgb": images[scene.EGO_CAMERA]["rgb"],
             "wrist_rgb": images[scene.WRIST_CAMERA]["rgb"],
@@ -147,7 +150,6 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
             "action": action,
             "subtask": s.info["subtask"],
             "obj": jnp.asarray(obj, jnp.int32),
-            "failed": nxt.info["failed"],  # the step from t blew up
             "disturbed": s.info["disturbed"] & (s.info["disturb_step"] == s.info["step"]),  # moved at t
             **{f"gt_{key}": v for key, v in gt.items() if key != "subtask"},
         }
@@ -155,12 +157,17 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
             seg = images[scene.EGO_CAMERA]["segmentation"]  # geom ids, -1 = background
             body = jnp.where(seg >= 0, geom_body[jnp.maximum(seg, 0)], -1)
             rec["masks"] = body[None] == obj_body[:, None, None]
-        return nxt, es, rec
+        return data, disturbed, executed, es, rec
 
-    record_and_step = jax.jit(jax.vmap(step_one, in_axes=(0, 0, None)))
+    record = jax.jit(jax.vmap(step_one, in_axes=(0, 0, None)))
+    physics = batched_physics(env)
+    finish = jax.jit(jax.vmap(env.finish_step))
 
     def step(s, es, action_noise: float = 0.0):
-        return record_and_step(s, es, jnp.float32(action_noise))
+        data, disturbed, executed, es, rec = record(s, es, jnp.float32(action_noise))
+        nxt = finish(s, executed, *physics(data), disturbed)
+        rec["failed"] = nxt.info["failed"]  # the step from t blew up
+        return nxt, es, rec
 
     return env, renderer, jax.jit(jax.vmap(reset_one)), step
 
@@ -395,7 +402,11 @@ def iter_episodes(
     chunk = min(chunk, num_episodes)
     bar = None  # opened once the rollout step has compiled, so that its rate is the steady one
     if not stats.compile_s:
-        log.info("%s: compiling the MJX rollout step at %d px (once per task and process)", task, image_size)
+        log.info(
+            "%s: compiling the MJX rollout step at %d px (once per task; its physics once per scene)",
+            task,
+            image_size,
+        )
     try:
         for c0 in range(0, num_episodes, chunk):
             n = min(chunk, num_episodes - c0)

@@ -15,7 +15,7 @@ import pytest
 
 import mjx_envs
 from mjx_envs import expert, generate, sketch_gt
-from mjx_envs.env import ACTION_DIM, PROPRIO_DIM
+from mjx_envs.env import ACTION_DIM, PROPRIO_DIM, batched_physics
 from sketcher_jax.data import EpisodeReader, SampleBuilder, SampleConfig, read_info
 from sketcher_jax.sketch import box_iou, parse, validate
 from sketcher_jax.text import SequenceBuilder, Tokenizer, parse_reasoning
@@ -183,6 +183,20 @@ def test_same_seed_identical_arrays(episodes):
     assert len(again) == N
     for a, b in zip(episodes, again):
         _same(a, b)
+
+
+def test_tasks_of_one_scene_share_the_compiled_physics(replay):
+    """The rollout step's physics (most of its compile time) is one jitted function per scene and
+    n_substeps: the other block tasks reuse what `place_a2b_left` compiled; another scene gets its own."""
+    env = replay[0]
+    physics = batched_physics(env)
+    assert physics._cache_size() == 1  # the replay's steps went through it
+    for task in ("place_a2b_right", "stack_blocks"):
+        assert batched_physics(generate.rollout_fns(task, SIZE)[0]) is physics  # built, not compiled
+    cups = mjx_envs.make("place_cups_on_plates", image_width=SIZE, image_height=SIZE)
+    assert cups.scene_config != env.scene_config and batched_physics(cups) is not physics
+    coarser = mjx_envs.make(TASK, image_width=SIZE, image_height=SIZE, n_substeps=10)
+    assert batched_physics(coarser) is not physics
 
 
 def test_noise_vanishes_where_the_expert_holds_still():
