@@ -151,6 +151,8 @@ def run_absl(main: Callable[[list[str]], int | None], errors: tuple[type[BaseExc
     prog = spec.name if spec is not None else os.path.basename(sys.argv[0]).removesuffix(".py")
 
     def parse(args: list[str]) -> list[str]:
+        # The argparse CLIs' spelling works here too (absl's own is --nocompile_cache).
+        args = ["--nocompile_cache" if a == "--no-compile-cache" else a for a in args]
         try:
             rest = flags.FLAGS(args)
         except (flags.Error, AttributeError, KeyError, TypeError, ValueError, *PATH_ERRORS) as e:

@@ -36,7 +36,11 @@ def run(module: str, *args: str) -> subprocess.CompletedProcess:
         ("train.main", ("--config", "configs/nope.py", "--workdir", "/tmp/w"), "configs/nope.py"),
         ("train.main", TINY, "--workdir is required"),
         ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.data.path=/nonexistent"), "no dataset at"),
-        ("train.main", (*TINY, "--workdir", "/tmp/w", "--config.batch_size=0"), "batch_size must be >= 1"),
+        (  # --no-compile-cache (the argparse CLIs' spelling) is accepted, so the config error is what remains
+            "train.main",
+            (*TINY, "--workdir", "/tmp/w", "--no-compile-cache", "--config.batch_size=0"),
+            "batch_size must be >= 1",
+        ),
         (
             "train.main",
             (*TINY, "--workdir", "/tmp/w", "--config.tokenizer_numbers=-1"),
