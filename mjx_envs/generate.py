@@ -573,6 +573,11 @@ def write_generated(
     return info, all_stats
 
 
+# The quickstart evaluates 4 envs: generating in chunks of 4 compiles the physics and the step's end at
+# the evaluation's batch shape, so `mjx_envs.evaluate` loads them from the persistent compilation cache.
+BUILTIN_CPU_CHUNK = 4
+
+
 def builtin_dataset(
     tasks: tuple[str, ...],
     episodes_per_task: int,
@@ -580,21 +585,25 @@ def builtin_dataset(
     seed: int,
     image_size: int = 64,
     *,
-    chunk: int = 16,
+    chunk: int | None = None,
     progress: bool = True,
 ) -> Path:
     """The built-in MJX dataset for training: cache_dir/<key>, generated on first use, reused after.
 
-    The key names tasks, episodes per task, seed and image size, plus a short hash of those and
-    `GENERATOR_VERSION` (so a generator change never reuses stale episodes). A cached directory that does
-    not read back (`read_info`) is regenerated.
+    The key names tasks, episodes per task, seed and image size, plus a short hash of those, the chunk
+    (the float results depend on the batch size) and `GENERATOR_VERSION` (so a generator change never
+    reuses stale episodes). A cached directory that does not read back (`read_info`) is regenerated.
+    `chunk` (envs per compiled batch) defaults to `BUILTIN_CPU_CHUNK` on a CPU, where a step's cost
+    is linear in the batch, and 16 elsewhere.
     """
     tasks = tuple(tasks)
+    chunk = chunk or (BUILTIN_CPU_CHUNK if jax.default_backend() == "cpu" else 16)
     spec = {
         "tasks": list(tasks),
         "episodes": episodes_per_task,
         "seed": seed,
         "image_size": image_size,
+        "chunk": chunk,
         "version": GENERATOR_VERSION,
         "settle": SETTLE_STEPS,
     }

@@ -296,6 +296,26 @@ def test_builtin_dataset_is_cached(episodes, tmp_path, monkeypatch):
     assert os.stat(path / "dataset_info.json").st_mtime_ns == mtime
 
 
+def test_builtin_dataset_key_holds_the_chunk(tmp_path, monkeypatch):
+    """The chunk changes the episodes' float results, so it is part of the cache key; on a CPU it
+    defaults to the quickstart evaluation's batch (BUILTIN_CPU_CHUNK)."""
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def record(path, *args, chunk, **kwargs):
+        calls.append((path, chunk))
+        raise Stop
+
+    monkeypatch.setattr(generate, "write_generated", record)
+    kw = dict(tasks=(TASK,), episodes_per_task=N, cache_dir=tmp_path, seed=SEED, image_size=SIZE)
+    for chunk in (None, CHUNK):
+        with pytest.raises(Stop):
+            generate.builtin_dataset(**kw, chunk=chunk, progress=False)
+    assert [c for _, c in calls] == [generate.BUILTIN_CPU_CHUNK, CHUNK] and calls[0][0] != calls[1][0]
+
+
 def test_rotation_reasoning_explains_the_turn():
     env = mjx_envs.make("rotate_object", image_width=SIZE, image_height=SIZE)
     tvars = {"objs": np.array([1]), "dir": np.array(-1.0), "perm": np.arange(4)}
