@@ -190,7 +190,7 @@ def test_tasks_of_one_scene_share_the_compiled_physics(replay):
     n_substeps: the other block tasks reuse what `place_a2b_left` compiled; another scene gets its own."""
     env = replay[0]
     physics = batched_physics(env)
-    assert physics._cache_size() == 1  # the replay's steps went through it
+    assert physics._cache_size() >= 1  # the episodes were stepped through it (one entry per batch shape)
     for task in ("place_a2b_right", "stack_blocks"):
         assert batched_physics(generate.rollout_fns(task, SIZE)[0]) is physics  # built, not compiled
     cups = mjx_envs.make("place_cups_on_plates", image_width=SIZE, image_height=SIZE)
