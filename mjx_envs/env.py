@@ -263,7 +263,7 @@ class TabletopEnv:
         return self.finish_step(state, action, data, penetration, disturbed)
 
     # `step` in three parts: only `physics` is expensive to compile, and it depends on the scene and
-    # `n_substeps` alone, so tasks that share a scene can share its compiled program (`mjx_envs.generate`).
+    # `n_substeps` alone, so tasks that share a scene can share its compiled program (`batched_physics`).
 
     def prepare_step(self, state: State, action: jax.Array) -> tuple[mjx.Data, jax.Array]:
         """(data with the action's controls and any due disturbance applied, bool[] disturbed so far)."""
