@@ -431,6 +431,24 @@ def batched_physics(env: TabletopEnv):
     return _PHYSICS[key]
 
 
+_VIEWS: dict = {}  # (scene, width, height) -> jitted batched ego + wrist render
+
+
+def batched_views(env: TabletopEnv):
+    """jit(vmap(render)) of the ego and wrist cameras at the env's image size: Data[B] -> {camera: {"rgb":
+    u8[B, H, W, 3], "depth", "segmentation"}}. Like the physics it depends only on the scene, so the tasks
+    of one scene compile it once per process and batch shape."""
+    c = env.config
+    key = (env.scene_config, c.image_width, c.image_height)
+    if key not in _VIEWS:
+        from mjx_envs.render import Renderer  # the ray caster only where images are asked for
+
+        cameras = (scene.EGO_CAMERA, scene.WRIST_CAMERA)
+        renderer = Renderer(env.mj_model, cameras=cameras, width=c.image_width, height=c.image_height)
+        _VIEWS[key] = jax.jit(jax.vmap(renderer.render))
+    return _VIEWS[key]
+
+
 def batched_step(env: TabletopEnv):
     """step(State[B], f32[B, 5]) -> State[B], the batched `env.step` as three jitted parts, the physics
     from `batched_physics`."""

@@ -56,7 +56,7 @@ import numpy as np
 
 import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
-from mjx_envs.env import ACTION_DIM, batched_step
+from mjx_envs.env import ACTION_DIM, batched_step, batched_views
 from mjx_envs.video import VideoWriter, frame
 from sketcher_jax import cli
 from sketcher_jax.sketch import Sketch, SketchError, box_iou
@@ -96,23 +96,15 @@ def batched_expert_fns(env):
 @functools.cache
 def batched_env_fns(env):
     """(reset, observe, step), jitted over a batch: observe(State) -> (ego u8[B,H,W,3], wrist, GT
-    sketch arrays); step(State, f32[B, 5]) -> State (`mjx_envs.env.batched_step`: envs of one scene
-    share its physics compilation). Images at the env's image size."""
-    from mjx_envs.render import Renderer
-
-    c = env.config
-    renderer = Renderer(
-        env.mj_model,
-        cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA),
-        width=c.image_width,
-        height=c.image_height,
-    )
+    sketch arrays); step(State, f32[B, 5]) -> State. Images at the env's image size. The rendering
+    (`batched_views`) and the physics (`batched_step`) are compiled once per scene, whatever the task."""
+    views, gt = batched_views(env), jax.jit(jax.vmap(functools.partial(sketch_gt.gt_arrays, env)))
 
     def observe(s):
-        images = renderer.render(s.data)
-        return images[scene.EGO_CAMERA]["rgb"], images[scene.WRIST_CAMERA]["rgb"], sketch_gt.gt_arrays(env, s)
+        images = views(s.data)
+        return images[scene.EGO_CAMERA]["rgb"], images[scene.WRIST_CAMERA]["rgb"], gt(s)
 
-    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(observe)), batched_step(env)
+    return jax.jit(jax.vmap(env.reset)), observe, batched_step(env)
 
 
 REACH_M, DESCEND_M, CLOSE_M, LIFT_M = 0.015, 0.02, 0.005, 0.03  # grasp funnel thresholds (m)

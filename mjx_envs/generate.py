@@ -61,7 +61,7 @@ import numpy as np
 
 import mjx_envs
 from mjx_envs import expert, scene, sketch_gt
-from mjx_envs.env import batched_physics
+from mjx_envs.env import batched_physics, batched_views
 from sketcher_jax import cli
 from sketcher_jax.data.annotate import (
     DONE_NONE_TEMPLATES,
@@ -97,14 +97,16 @@ GENERATOR_VERSION = 2  # part of the builtin dataset's cache key: bump when the 
 def rollout_fns(
     task: str, image_size: int, disturb: float = 0.0, masks: bool = False, reference_box: bool = False
 ):
-    """(env, renderer, jitted batched reset, batched record-and-step), built once per process
-    and (task, image size, disturbance probability, masks, `EnvConfig.reference_box`). With `masks`,
-    every record also holds "masks" bool[N, S, S]: each object's pixels in the ego view (what automatic
-    annotation sees; `sketcher_jax.data.agreement`). `step(state, expert_state, action_noise=0.0)`: with
-    noise > 0 (m) the executed action carries the expert's injected noise (`expert.noisy`) while the
-    record keeps the clean action; the noise scale is traced, so clean and noisy rollouts share one
-    compilation. The step is three jitted calls: record and prepare (task-specific), the physics
-    (`mjx_envs.env.batched_physics`, compiled once for all the tasks of a scene) and the step's end.
+    """(env, the batched ego + wrist render, jitted batched reset, batched record-and-step), built once
+    per process and (task, image size, disturbance probability, masks, `EnvConfig.reference_box`).
+
+    With `masks`, every record also holds "masks" bool[N, S, S]: each object's pixels in the ego view
+    (what automatic annotation sees; `sketcher_jax.data.agreement`). `step(state, expert_state,
+    action_noise=0.0)`: with noise > 0 (m) the executed action carries the expert's injected noise
+    (`expert.noisy`) while the record keeps the clean action; the noise scale is traced, so clean and
+    noisy rollouts share one compilation. The step is four jitted calls: the rendering
+    (`mjx_envs.env.batched_views`) and the physics (`mjx_envs.env.batched_physics`), each compiled once
+    for all the tasks of a scene, then record-and-prepare and the step's end (task-specific).
 
     jit caches per input shape, so every chunk size compiles once and is reused afterwards.
     """
@@ -113,8 +115,6 @@ def rollout_fns(
 
 @functools.cache
 def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, reference_box: bool):
-    from mjx_envs.render import Renderer
-
     env = mjx_envs.make(
         task,
         image_width=image_size,
@@ -122,9 +122,7 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         disturb_prob=disturb,
         reference_box=reference_box,
     )
-    renderer = Renderer(
-        env.mj_model, cameras=(scene.EGO_CAMERA, scene.WRIST_CAMERA), width=image_size, height=image_size
-    )
+    views = batched_views(env)  # compiled once per scene and image size, shared by its tasks
     geom_body = jnp.asarray(env.mj_model.geom_bodyid, jnp.int32)  # an object's pixels: any geom of its body
     obj_body = jnp.asarray(env.obj_body, jnp.int32)
 
@@ -132,9 +130,9 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
         s = env.reset(rng)
         return s, expert.init(env, s)
 
-    def step_one(s, es, action_noise):
-        """Record state t (images, proprio, GT) and the expert's action a_t, and prepare the step to t + 1."""
-        images = renderer.render(s.data)
+    def step_one(s, es, images, action_noise):
+        """Record state t (its images, proprio, GT) and the expert's action a_t, and prepare the step to
+        t + 1."""
         gt = sketch_gt.gt_arrays(env, s)
         k = env.current_subtask(s.info)
         obj, _, _ = env.task.goal(env, s.data, s.info["task"], k)
@@ -159,17 +157,17 @@ def _build_rollout_fns(task: str, image_size: int, disturb: float, masks: bool, 
             rec["masks"] = body[None] == obj_body[:, None, None]
         return data, disturbed, executed, es, rec
 
-    record = jax.jit(jax.vmap(step_one, in_axes=(0, 0, None)))
+    record = jax.jit(jax.vmap(step_one, in_axes=(0, 0, 0, None)))
     physics = batched_physics(env)
     finish = jax.jit(jax.vmap(env.finish_step))
 
     def step(s, es, action_noise: float = 0.0):
-        data, disturbed, executed, es, rec = record(s, es, jnp.float32(action_noise))
+        data, disturbed, executed, es, rec = record(s, es, views(s.data), jnp.float32(action_noise))
         nxt = finish(s, executed, *physics(data), disturbed)
         rec["failed"] = nxt.info["failed"]  # the step from t blew up
         return nxt, es, rec
 
-    return env, renderer, jax.jit(jax.vmap(reset_one)), step
+    return env, views, jax.jit(jax.vmap(reset_one)), step
 
 
 def _episode_keys(seed: int, task: str, start: int, count: int) -> jax.Array:

@@ -15,7 +15,7 @@ import pytest
 
 import mjx_envs
 from mjx_envs import expert, generate, sketch_gt
-from mjx_envs.env import ACTION_DIM, PROPRIO_DIM, batched_physics
+from mjx_envs.env import ACTION_DIM, PROPRIO_DIM, batched_physics, batched_views
 from sketcher_jax.data import EpisodeReader, SampleBuilder, SampleConfig, read_info
 from sketcher_jax.sketch import box_iou, parse, validate
 from sketcher_jax.text import SequenceBuilder, Tokenizer, parse_reasoning
@@ -185,18 +185,24 @@ def test_same_seed_identical_arrays(episodes):
         _same(a, b)
 
 
-def test_tasks_of_one_scene_share_the_compiled_physics(replay):
-    """The rollout step's physics (most of its compile time) is one jitted function per scene and
-    n_substeps: the other block tasks reuse what `place_a2b_left` compiled; another scene gets its own."""
-    env = replay[0]
+def test_tasks_of_one_scene_share_the_compiled_physics_and_rendering(replay):
+    """The rollout step's physics and rendering (most of its compile time) are one jitted function each
+    per scene (and n_substeps / image size): the other block tasks reuse what `place_a2b_left` compiled
+    (and so does `mjx_envs.evaluate`, through the same functions); another scene gets its own."""
+    env, views = replay[0], generate.rollout_fns(TASK, SIZE)[1]
     physics = batched_physics(env)
-    assert physics._cache_size() >= 1  # the episodes were stepped through it (one entry per batch shape)
+    for fn in (physics, views):  # the episodes were stepped through them (one entry per batch shape)
+        assert fn._cache_size() >= 1
     for task in ("place_a2b_right", "stack_blocks"):
-        assert batched_physics(generate.rollout_fns(task, SIZE)[0]) is physics  # built, not compiled
+        other = generate.rollout_fns(task, SIZE)  # built, not compiled
+        assert batched_physics(other[0]) is physics and other[1] is views is batched_views(other[0])
     cups = mjx_envs.make("place_cups_on_plates", image_width=SIZE, image_height=SIZE)
     assert cups.scene_config != env.scene_config and batched_physics(cups) is not physics
+    assert batched_views(cups) is not views
     coarser = mjx_envs.make(TASK, image_width=SIZE, image_height=SIZE, n_substeps=10)
-    assert batched_physics(coarser) is not physics
+    assert batched_physics(coarser) is not physics and batched_views(coarser) is views
+    larger = mjx_envs.make(TASK, image_width=2 * SIZE, image_height=2 * SIZE)
+    assert batched_views(larger) is not views
 
 
 def test_noise_vanishes_where_the_expert_holds_still():
