@@ -206,4 +206,6 @@ def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, 
         return None
     from tqdm import tqdm
 
+    if not sys.stderr.isatty():  # a log file keeps every redraw: one line every 30 s, not ten a second
+        kwargs.setdefault("mininterval", 30.0)
     return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, **kwargs)

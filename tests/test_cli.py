@@ -89,3 +89,17 @@ def test_mjx_import_prints_nothing():
         [sys.executable, "-c", "import mjx_envs.env"], cwd=REPO, capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0 and proc.stdout == "", proc.stdout
+
+
+def test_progress_bar_redraws_rarely_into_a_log(monkeypatch):
+    """Into a file (CI logs, nohup) a bar writes a line per redraw: at most one every 30 s there."""
+    import io
+
+    from sketcher_jax.cli import progress_bar
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    bar = progress_bar(1000, "training", "step")
+    for _ in range(1000):
+        bar.update()
+    bar.close()
+    assert bar.mininterval == 30.0 and sys.stderr.getvalue().count("\r") <= 3, sys.stderr.getvalue()

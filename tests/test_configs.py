@@ -33,7 +33,7 @@ def test_policy_sees_pose_not_velocities(variant):
     assert c.data.state_dims == 6 and c.data.delta_action_dims == 4
 
 
-@pytest.mark.parametrize("variant", ["small", "mini"])
+@pytest.mark.parametrize("variant", ["small", "mini", "tiny"])
 def test_sequence_fits_the_reasoning(variant):
     c, m = stage3.get_config(variant), get_model_config(variant)
     assert c.data.max_len - m.image_tokens >= REASONING_TOKENS
