@@ -449,8 +449,8 @@ def iter_episodes(
                 stats.steps += T
                 yield ep
             if bar is not None:
+                bar.set_postfix(kept=stats.kept, dropped=stats.dropped, refresh=False)  # drawn by update
                 bar.update(n)
-                bar.set_postfix(kept=stats.kept, dropped=stats.dropped, refresh=True)
     finally:
         if bar is not None:
             bar.close()

@@ -290,7 +290,7 @@ def loop(
                 }
                 metrics_log.write(done, last)
                 windows, counts = [None] * parts, [0] * parts
-                bar.set_postfix(loss=f"{last['loss']:.4f}")
+                bar.set_postfix(loss=f"{last['loss']:.4f}", refresh=False)
             if evaluator is not None and (done % cfg.eval_every == 0 or done == total_micro):
                 scores = evaluator(state.params)
                 metrics_log.write(done, scores)
