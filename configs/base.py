@@ -48,7 +48,7 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.data.episodes_per_task = {"pi0": 200, "small": 200, "mini": 200, "tiny": 8}[variant]
     # Total sequence (images + text + action tokens); small / mini: 3 x 64 image tokens + the reasoning;
     # tiny: 3 x 16 image tokens + 347 text tokens, room for the MJX suite's longest reasoning sample
-    # (the quickstart's step is about 20 % faster than at 448 on a CPU).
+    # (a quickstart update is 15-20 % faster than at 448 on a CPU).
     c.data.max_len = {"pi0": 1280, "small": 640, "mini": 640, "tiny": 400}[variant]
     c.data.num_workers = 0
     c.data.episode_cache = 256  # decoded episodes kept per process (samples are drawn across episodes)
