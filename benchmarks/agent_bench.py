@@ -1,12 +1,15 @@
 """Per-decision latency of the See-Think-Sketch-Act agent: the jitted calls `SketchAgent` makes.
 
     python benchmarks/agent_bench.py [--variant pi0] [--batches 1,64] [--reason-tokens 192] [--iters 5]
+                                     [--compare-scan]
 
 For each batch size: `decide` (sketch rendering onto the reference view + prefill over 3 images and
 the prompt + gate + the gate's decode step), `reason` (KV-cached greedy decode of the reasoning, all
 rows active; random weights rarely emit <EOR>, so it runs the full `--reason-tokens`) and `act` (an
 action chunk, 10 flow steps on the cache). Prints ms per call, reasoning tokens/s and the time to
 produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameters, random weights.
+The policy runs its layers unrolled (`Policy(unroll_layers=True)`, the default); `--compare-scan` first
+times the same calls at the first batch size with the layers under `nn.scan`, as before issue 15.
 """
 
 from __future__ import annotations
@@ -41,12 +44,21 @@ def synthetic_batch(policy: Policy, batch: int, prompt_tokens: int, seed: int = 
     )
 
 
-def bench(variant: str, batches: list[int], reason_tokens: int, prompt_tokens: int, iters: int) -> list[dict]:
+def bench(
+    variant: str, batches: list[int], reason_tokens: int, prompt_tokens: int, iters: int, unroll: bool = True
+) -> list[dict]:
     cfg = get_model_config(variant).replace(param_dtype="bfloat16")
     model = SketcherModel(cfg)
-    params = jax.jit(model.init)(jax.random.key(0))
     max_len = cfg.image_tokens + prompt_tokens + reason_tokens + 2 + 1 + cfg.action_horizon
-    policy = Policy(model, params, Tokenizer(), max_len=max_len, max_reasoning_tokens=reason_tokens)
+    policy = Policy(
+        model,
+        jax.jit(model.init)(jax.random.key(0)),
+        Tokenizer(),
+        max_len=max_len,
+        max_reasoning_tokens=reason_tokens,
+        unroll_layers=unroll,
+    )
+    params = policy.params
     rows = []
     for b in batches:
         batch = synthetic_batch(policy, b, prompt_tokens)
@@ -84,10 +96,19 @@ def main() -> None:
     ap.add_argument("--reason-tokens", type=int, default=192)
     ap.add_argument("--prompt-tokens", type=int, default=48)
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--compare-scan", action="store_true", help="also time the scanned layers (first batch)")
     a = ap.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind}, jax {jax.__version__}, variant {a.variant} (bf16 params)")
-    rows = bench(a.variant, [int(x) for x in a.batches.split(",")], a.reason_tokens, a.prompt_tokens, a.iters)
+    batches = [int(x) for x in a.batches.split(",")]
+    if a.compare_scan:
+        (r,) = bench(a.variant, batches[:1], a.reason_tokens, a.prompt_tokens, a.iters, unroll=False)
+        print(
+            f"layers under nn.scan, batch {r['batch']}: decide {r['decide_ms']:.1f} ms, "
+            f"{r['token_ms']:.2f} ms/token, act {r['act_ms']:.1f} ms"
+        )
+    rows = bench(a.variant, batches, a.reason_tokens, a.prompt_tokens, a.iters)
+    print("layers unrolled (the policy's default):")
     print(
         f"{'batch':>5} {'prefix':>6} {'decide ms':>9} {'reason ms':>9} {'tokens':>6} {'ms/token':>8} "
         f"{'tokens/s':>9} {'s/sketch':>8} {'act ms':>7} {'peak GiB':>8}"

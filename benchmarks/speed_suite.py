@@ -10,7 +10,8 @@ the row names say so):
   train  benchmarks/train_bench.py: pi0 stage-3 update, global batch 32 on one GPU: MFU          >= 45 %
   agent  benchmarks/agent_bench.py: pi0 reasoning decode ms/token at batch 1 (<= 2.5) and 64 (<= 6),
          a 200-token sketch at batch 1 (<= 0.5 s), an action chunk (H = 50, 10 flow steps) at batch 1
-         (<= 20 ms)
+         (<= 20 ms); the GPU run also times the layers under `nn.scan` at batch 1 (`--compare-scan`, the
+         layout before the policy unrolled them), noted beside the unrolled numbers
   serve  benchmarks/serve_bench.py: `small` policy server, 8 concurrent clients, batched / one-at-a-time
          throughput (>= 4x) and the p99 latency
   mjx    python -m mjx_envs.bench on tidy_table at 1k / 4k / 16k envs: physics steps/s (>= 1M at >= 4k
@@ -18,7 +19,7 @@ the row names say so):
 The rows run one after another; a row's timeout is its share (`WEIGHTS`) of the budget still left, so time
 a row does not use goes to the next ones, and a row that fails or runs out of time loses only itself (what
 it printed before is still parsed: the MJX bench prints one line per env count). The whole stays inside
-`--budget-s` (default 510 s, under 9 minutes with start-up). Writes <out>/<row>.log (each subprocess's
+`--budget-s` (default 530 s, under 9 minutes with start-up). Writes <out>/<row>.log (each subprocess's
 stdout + stderr), <out>/table.md and <out>/results.json, and prints the table.
 """
 
@@ -39,7 +40,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # for sketcher_jax's model configs (imported without starting a backend)
 ORDER = ("train", "agent", "serve", "mjx")  # MJX last: it is the likeliest to run long and prints as it goes
-WEIGHTS = {"train": 140, "agent": 120, "serve": 110, "mjx": 140}  # shares of the budget, in seconds at 510
+# shares of the budget, in seconds at 530. The H100 run of 2026-12-21 needed train 81 s, agent 82 s (scanned
+# layers; unrolled ones compile about 2.5x longer on the CPU), serve more than its 101 s (two servers warming
+# up, the batching one for 4 batch sizes), mjx more than 132 s (one compile per env count)
+WEIGHTS = {"train": 95, "agent": 150, "serve": 140, "mjx": 145}
 
 
 # Per-row settings: (field, GPU run, CPU smoke run); --train-micro / --mjx-envs override micro / envs.
@@ -86,6 +90,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
                 "benchmarks/agent_bench.py",
                 *("--variant", s["variant"], "--batches", batches, "--reason-tokens", "200"),
                 *("--iters", str(s["agent_iters"])),
+                *(() if args.smoke else ("--compare-scan",)),
             ],
             {},
         ),
@@ -207,7 +212,11 @@ def parse_train(text: str) -> dict:
 def parse_agent(text: str) -> dict:
     keys = ("batch", "prefix", "decide_ms", "reason_ms", "tokens", "token_ms", "tokens_per_s", "sketch_s")
     keys += ("act_ms", "peak_gib")
-    return dict(rows=[dict(zip(keys, r)) for r in _numeric_rows(text, "decide ms", len(keys))])
+    scan = re.search(rf"under nn.scan, batch \d+: decide ({NUM}) ms, ({NUM}) ms/token, act ({NUM}) ms", text)
+    return dict(
+        rows=[dict(zip(keys, r)) for r in _numeric_rows(text, "decide ms", len(keys))],
+        scan=scan and dict(zip(("decide_ms", "token_ms", "act_ms"), map(float, scan.groups()))),
+    )
 
 
 def parse_mjx(text: str) -> dict:
@@ -284,7 +293,7 @@ def rows_agent(p: dict, run: dict, s: dict) -> list[dict]:
     from sketcher_jax.models import get_model_config  # no backend is started by importing the config
 
     H = get_model_config(s["variant"]).action_horizon
-    by_batch = {int(r["batch"]): r for r in p["rows"]}
+    by_batch, scan = {int(r["batch"]): r for r in p["rows"]}, p.get("scan")
     b1, bn = s["agent_batches"]
     out = []
     for b, target, limit in ((b1, "<= 2.5 ms/token", 2.5), (bn, "<= 6 ms/token", 6.0)):
@@ -294,7 +303,8 @@ def rows_agent(p: dict, run: dict, s: dict) -> list[dict]:
             out.append(_row(name, None, "", target, None, run))
             continue
         shown = f"{r['token_ms']:.2f} ms/token ({r['tokens']:.0f} tokens, {r['tokens_per_s']:.0f} tokens/s)"
-        out.append(_row(name, r["token_ms"], shown, target, lambda v, lim=limit: v <= lim, run))
+        note = f"layers under nn.scan: {scan['token_ms']:.2f} ms/token" if scan and b == b1 else ""
+        out.append(_row(name, r["token_ms"], shown, target, lambda v, lim=limit: v <= lim, run, note))
     r = by_batch.get(b1)
     name = f"200-token sketch, {s['variant']}, batch {b1}: decide + 200 reasoning tokens"
     if r is None:
@@ -309,7 +319,8 @@ def rows_agent(p: dict, run: dict, s: dict) -> list[dict]:
     if r is None:
         out.append(_row(name, None, "", "<= 20 ms", None, run))
     else:
-        out.append(_row(name, r["act_ms"], f"{r['act_ms']:.1f} ms", "<= 20 ms", lambda v: v <= 20, run))
+        note = f"layers under nn.scan: {scan['act_ms']:.1f} ms" if scan else ""
+        out.append(_row(name, r["act_ms"], f"{r['act_ms']:.1f} ms", "<= 20 ms", lambda v: v <= 20, run, note))
     return out
 
 
@@ -388,14 +399,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="/tmp/speed_suite", help="logs, table.md and results.json go here")
     ap.add_argument("--smoke", action="store_true", help="tiny model, few envs / iterations (CPU check)")
-    ap.add_argument("--budget-s", type=float, default=None, help="whole suite (default 510, smoke 360)")
+    ap.add_argument("--budget-s", type=float, default=None, help="whole suite (default 530, smoke 360)")
     ap.add_argument("--rows", default=",".join(ORDER), help=f"a subset of {','.join(ORDER)}")
     ap.add_argument("--train-micro", default=None, help="train_bench --micro (default 32, smoke 4)")
     ap.add_argument("--mjx-envs", default=None, help="mjx_envs.bench --envs (default 1024,4096,16384)")
     ap.add_argument("--peak-tflops", type=float, default=989.0, help="MFU denominator (H100/H200 bf16)")
     args = ap.parse_args()
     t_start = time.monotonic()
-    budget = args.budget_s or (360.0 if args.smoke else 510.0)
+    budget = args.budget_s or (360.0 if args.smoke else 530.0)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     selected = [r for r in ORDER if r in args.rows.split(",")]

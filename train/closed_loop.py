@@ -77,6 +77,7 @@ class ClosedLoopEval:
             log.info(
                 "eval %s: success %.3f, subtasks %.3f", task, row["success_rate"], row["subtask_completion"]
             )
+        self.policy.params = None  # the policy's unrolled copy of the layers is not kept between evaluations
         for k in ("success_rate", "subtask_completion"):
             out[f"eval/{k}"] = float(np.mean([out[f"eval/{t}/{k}"] for t in self.envs]))
         out["eval/seconds"] = time.perf_counter() - t0

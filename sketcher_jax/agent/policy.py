@@ -10,6 +10,11 @@ as soon as every *active* row emitted <EOR>. `rng` is one key for the batch or o
 (`models.model.keys_per_row`; each shape compiles once), drawn from per-row streams with the jitted
 `draw(streams, rows)` -> (streams advanced where rows, keys). The sketch image is built exactly as in
 training (`model_inputs.model_batch` renders the sketch onto the reference view inside `decide`).
+
+Inference runs the layers unrolled (`unroll_layers`, on by default): a model trained under `nn.scan`
+gets its stacked layer parameters split once, when `params` is set, and the decode loop then reads each
+layer's weights in place instead of slicing them out of the stack at every token (`small` on 2 CPU
+cores: 45 -> 9.5 ms per reasoning token; benchmarks/RESULTS.md, issue 15). Always pass `policy.params`.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sketcher_jax import checkpoints
+from sketcher_jax.checkpoints import flatten, unflatten
 from sketcher_jax.data.normalize import Mode, NormStats, load_norm_stats, normalize, unnormalize
 from sketcher_jax.data.samples import (
     NUM_IMAGES,
@@ -38,6 +44,7 @@ from sketcher_jax.models import ModelConfig, SketcherModel
 from sketcher_jax.sketch import Sketch, SketchSpec, to_arrays
 from sketcher_jax.text import SequenceBuilder, Tokenizer
 from sketcher_jax.text.tokenizer import PALIGEMMA_SPECIAL
+from sketcher_jax.weights.mapping import unstack_layers
 
 
 class PolicyError(ValueError):
@@ -91,13 +98,16 @@ class Policy:
         num_flow_steps: int = 10,
         io: PolicyIO | None = None,
         ablation: Ablation | None = None,
+        unroll_layers: bool = True,
     ):
         c = model.config
         if c.num_images != NUM_IMAGES:
             raise PolicyError(
                 f"the agent feeds {NUM_IMAGES} images (base, wrist, sketch); the model takes {c.num_images}"
             )
-        self.model, self.params, self.tokenizer = model, params, tokenizer
+        self._unroll = unroll_layers and c.scan
+        self.model = SketcherModel(c.replace(scan=False)) if self._unroll else model
+        self.params, self.tokenizer = params, tokenizer
         self.sequences = SequenceBuilder(
             tokenizer,
             max_len=max_len,
@@ -149,6 +159,18 @@ class Policy:
             except ValueError as e:
                 raise PolicyError(f"{cfg_file}: data: {e}") from None
         return cls(SketcherModel(mcfg), params, tokenizer, max_len=int(max_len), norm_stats=stats, **kwargs)
+
+    @property
+    def params(self):
+        """The parameters the jitted calls take, in `self.model`'s layout."""
+        return self._params
+
+    @params.setter
+    def params(self, params) -> None:
+        """Accepts the trained (scanned) layout; splits the stacked layers when unrolling."""
+        if self._unroll and params is not None:
+            params = unflatten(unstack_layers(flatten(params), self.model.config))
+        self._params = params
 
     # -- host-side conversions -------------------------------------------------------------------
 

@@ -118,7 +118,7 @@ class Attention(nn.Module):
     implementation: str = "auto"
 
     @nn.compact
-    def __call__(self, xs, positions, mask, cache, write_index):
+    def __call__(self, xs, positions, mask, cache, write_index, layer=None):
         c0 = self.configs[0]
         N, K, H = c0.num_heads, c0.num_kv_heads, c0.head_dim
         init = nn.initializers.lecun_normal(in_axis=-2, out_axis=-1, batch_axis=())
@@ -157,6 +157,11 @@ class Attention(nn.Module):
             keys = jnp.concatenate([cache[0].astype(self.dtype), k], axis=1)
             values = jnp.concatenate([cache[1].astype(self.dtype), v], axis=1)
             new_cache = (k, v)
+        elif layer is not None:  # the buffer of every layer [L, B, S, K, H]: write this layer's rows in place
+            at = (layer, 0, write_index, 0, 0)
+            ck = jax.lax.dynamic_update_slice(cache[0], k[None].astype(cache[0].dtype), at)
+            cv = jax.lax.dynamic_update_slice(cache[1], v[None].astype(cache[1].dtype), at)
+            new_cache, keys, values = (ck, cv), ck[layer].astype(self.dtype), cv[layer].astype(self.dtype)
         else:
             ck = jax.lax.dynamic_update_slice_in_dim(cache[0], k.astype(cache[0].dtype), write_index, axis=1)
             cv = jax.lax.dynamic_update_slice_in_dim(cache[1], v.astype(cache[1].dtype), write_index, axis=1)
@@ -230,14 +235,14 @@ class Block(nn.Module):
     implementation: str = "auto"
 
     @nn.compact
-    def __call__(self, xs, positions, mask, cache, write_index):
+    def __call__(self, xs, positions, mask, cache, write_index, layer=None):
         normed = [
             None if x is None else RMSNorm(self.param_dtype, name=f"pre_attention_norm{_suffix(i)}")(x)
             for i, x in enumerate(xs)
         ]
         attn, new_cache = Attention(
             self.configs, self.dtype, self.param_dtype, self.implementation, name="attn"
-        )(normed, positions, mask, cache, write_index)
+        )(normed, positions, mask, cache, write_index, layer)
         out = []
         for i, (x, a, c) in enumerate(zip(xs, attn, self.configs)):
             if x is None:
@@ -316,6 +321,10 @@ class MixtureOfTransformers(nn.Module):
         xs = [None if x is None else x.astype(self.dtype) for x in xs]
         if self.scan:
             xs, new_cache = self.layers(xs, positions, mask, cache, write_index)
+        elif cache is not None and write_index is not None:  # decoding: each layer writes the buffer in place
+            new_cache = cache
+            for i in range(self.configs[0].depth):
+                xs, new_cache = getattr(self, f"layers_{i}")(xs, positions, mask, new_cache, write_index, i)
         else:
             layer_caches = []
             for i in range(self.configs[0].depth):

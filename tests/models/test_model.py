@@ -86,6 +86,29 @@ def test_sample_actions_cached_equals_recomputed(model, params, batch):
     assert cached.shape == (2, model.config.action_horizon, model.config.action_dim)
 
 
+def test_unrolled_layers_decode_like_the_scanned_stack(model, params, batch, full):
+    """The policy's inference layout (`Policy(unroll_layers=True)`: scan=False, the stacked layers split,
+    each decode step writing its layer's rows of the KV buffer in place) gives the scanned model's
+    logits token by token and its action chunk."""
+    from sketcher_jax.agent import Policy
+    from sketcher_jax.text import Tokenizer
+
+    policy = Policy(model, params, Tokenizer(), max_len=model.config.image_tokens + 64)
+    unrolled, split = policy.model, policy.params
+    assert not unrolled.config.scan and "layers_0" in split["llm"] and "layers" not in split["llm"]
+    for cached, (want,) in _cached_vs_full(unrolled, split, batch, full):
+        _close(cached, want)
+    cache, _ = model.prefill(params, prefix_obs(batch.obs, PREFIX), 4)
+    ucache, _ = unrolled.prefill(split, prefix_obs(batch.obs, PREFIX), 4)
+    gate = batch.obs.tokens[np.arange(2), np.asarray(PREFIX)]
+    noise = jax.random.normal(jax.random.key(3), batch.actions.shape)
+    chunks = [
+        m.sample_actions(p, m.decode_step(p, c, gate)[1], batch.obs.state, noise=noise, num_steps=2)
+        for m, p, c in ((model, params, cache), (unrolled, split, ucache))
+    ]
+    _close(chunks[1], chunks[0])
+
+
 def test_prefix_does_not_see_suffix(model, params, batch):
     """Changing reasoning tokens and actions leaves the prefix outputs unchanged."""
     fwd = jax.jit(model.forward)
