@@ -4,7 +4,8 @@ request at a time and batching requests of several connections into one model ca
     python benchmarks/serve_bench.py [--variant tiny] [--policy DIR] [--clients 8] [--requests 200]
         [--max-batch 8] [--batch-wait-ms 5] [--max-reasoning-tokens 16] [--skip-robustness]
 
-Starts the server as a subprocess twice, with `--max-batch 1` and with `--max-batch N` (random weights
+Starts two servers as subprocesses at once (they compile side by side; the loads then run one after the
+other), with `--max-batch 1` and with `--max-batch N` (random weights
 of `--variant` unless --policy is given; the server runs on CPU unless $JAX_PLATFORMS says otherwise:
 `JAX_PLATFORMS=cuda python benchmarks/serve_bench.py --variant small` on a GPU), and on each
   1. robustness (the batching server only): sends malformed msgpack, a text frame, a non-map, missing
@@ -68,13 +69,20 @@ def make_export(variant: str, path: Path) -> Path:
     return path
 
 
-def start_server(args: list[str], timeout: float = 600) -> tuple[subprocess.Popen, int]:
+def launch_server(args: list[str]) -> tuple[subprocess.Popen, queue.Queue]:
+    """Starts `python -m sketcher_jax.serve` (no GPU memory preallocated: the servers share the card)."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env.setdefault("JAX_PLATFORMS", "cpu")
+    env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
     cmd = [sys.executable, "-m", "sketcher_jax.serve", *args, "--port", "0", "--log-level", "ERROR"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    return proc, lines
+
+
+def wait_listening(proc: subprocess.Popen, lines: queue.Queue, timeout: float = 600) -> int:
+    """The port a launched server listens on, once it has compiled."""
     t_end = time.time() + timeout
     while time.time() < t_end:
         try:
@@ -84,7 +92,7 @@ def start_server(args: list[str], timeout: float = 600) -> tuple[subprocess.Pope
                 break
             continue
         if m := re.search(r"listening on ws://[^:]+:(\d+)", line):
-            return proc, int(m.group(1))
+            return int(m.group(1))
         print("server:", line.rstrip())
     proc.kill()
     raise SystemExit("the server did not start")
@@ -266,15 +274,17 @@ def main() -> int:
         server_args = ["--policy", policy, "--max-frame-mb", str(LIMIT_MB), "--action-dim", "5"]
         server_args += ["--max-reasoning-tokens", str(args.max_reasoning_tokens)]
         server_args += ["--batch-wait-ms", str(args.batch_wait_ms)]
-        for max_batch in sorted({1, args.max_batch}):
-            t = time.perf_counter()
-            proc, port = start_server([*server_args, "--max-batch", str(max_batch)])
+        # both servers compile at once; the loads run one after the other once both listen
+        t = time.perf_counter()
+        sizes = sorted({1, args.max_batch})
+        servers = {n: launch_server([*server_args, "--max-batch", str(n)]) for n in sizes}
+        try:
+            ports = {n: wait_listening(*servers[n]) for n in sizes}
             cpu = platform.processor() or platform.machine()
-            print(
-                f"server (max_batch {max_batch}) up in {time.perf_counter() - t:.1f} s on port {port} "
-                f"({cpu}, {os.cpu_count()} cores)"
-            )
-            try:
+            up = time.perf_counter() - t
+            print(f"servers (max_batch {sizes}) up in {up:.1f} s ({cpu}, {os.cpu_count()} cores)")
+            for max_batch in sizes:
+                port, proc = ports[max_batch], servers[max_batch][0]
                 if max_batch == args.max_batch and not args.skip_robustness:
                     robust = robustness(port)
                     print(f"\nrobustness: {'PASS' if robust else 'FAIL'}")
@@ -283,9 +293,12 @@ def main() -> int:
                 print("\nload:", json.dumps(result, indent=1))
                 ok &= result["failures"] == 0 and proc.poll() is None
                 results.append(result)
-            finally:
-                proc.terminate()
+                proc.terminate()  # the next load runs alone
                 proc.wait(30)
+        finally:
+            for proc, _ in servers.values():
+                if proc.poll() is None:
+                    proc.kill()
     print(f"\n{args.clients} clients x {args.requests} requests, variant {args.policy or args.variant}\n")
     print(table(results))
     print(f"\n{'PASS' if ok else 'FAIL'}")

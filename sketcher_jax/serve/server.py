@@ -434,28 +434,33 @@ class PolicyServer(BackgroundServer):
             self._serve(batch)
 
     def warmup(self) -> float:
-        """Compiles decide / reason / act / draw (one key per row) for every padded batch size; returns the
-        seconds it took."""
+        """Compiles decide / reason / act / draw (one key per row) for every padded batch size, the sizes in
+        parallel threads (XLA compiles without the GIL); returns the seconds it took."""
         t = time.perf_counter()
-        p, S = self.policy, self.policy.image_size
-        for n in self.config.batch_sizes:
-            img = np.zeros((n, S, S, 3), np.uint8)
-            batch = p.batch(
-                img,
-                img,
-                img,
-                np.zeros(n, bool),
-                [p.sketch_fields(None, S, S)] * n,
-                [p.prompt("warm up", [], None)] * n,
-                np.zeros((n, self.state_dim or 1), np.float32),
-            )
-            cache, logits, _, state = p.decide(p.params, batch, np.ones(n, bool))
-            _, keys = p.draw(jax.random.split(jax.random.key(0), n), np.ones(n, bool))  # as sessions draw
-            jax.block_until_ready(p.act(p.params, cache, state, keys))
-            jax.block_until_ready(
-                p.reason(p.params, cache, logits, keys, np.zeros(n, bool), np.zeros(n, np.float32))
-            )
+        sizes = self.config.batch_sizes
+        with concurrent.futures.ThreadPoolExecutor(len(sizes), thread_name_prefix="warmup") as pool:
+            list(pool.map(self._warm, sizes))  # list(): re-raises a compile error here
         return time.perf_counter() - t
+
+    def _warm(self, n: int) -> None:
+        """Runs each model call once at batch size n."""
+        p, S = self.policy, self.policy.image_size
+        img = np.zeros((n, S, S, 3), np.uint8)
+        batch = p.batch(
+            img,
+            img,
+            img,
+            np.zeros(n, bool),
+            [p.sketch_fields(None, S, S)] * n,
+            [p.prompt("warm up", [], None)] * n,
+            np.zeros((n, self.state_dim or 1), np.float32),
+        )
+        cache, logits, _, state = p.decide(p.params, batch, np.ones(n, bool))
+        _, keys = p.draw(jax.random.split(jax.random.key(0), n), np.ones(n, bool))  # as sessions draw
+        jax.block_until_ready(p.act(p.params, cache, state, keys))
+        jax.block_until_ready(
+            p.reason(p.params, cache, logits, keys, np.zeros(n, bool), np.zeros(n, np.float32))
+        )
 
     # -- websocket handling ------------------------------------------------------------------------
 
