@@ -14,7 +14,7 @@ training (`model_inputs.model_batch` renders the sketch onto the reference view 
 Inference runs the layers unrolled (`unroll_layers`, on by default): a model trained under `nn.scan`
 gets its stacked layer parameters split once, when `params` is set, and the decode loop then reads each
 layer's weights in place instead of slicing them out of the stack at every token (`small` on 2 CPU
-cores: 45 -> 9.5 ms per reasoning token; benchmarks/RESULTS.md, issue 15). Always pass `policy.params`.
+cores: 42 -> 7.7 ms per reasoning token; benchmarks/RESULTS.md, issue 15). Always pass `policy.params`.
 """
 
 from __future__ import annotations

@@ -110,7 +110,8 @@ def attention_impl(name: str, dtype, q_len: int = 0, kv_len: int = 0) -> str | N
 
 
 class Attention(nn.Module):
-    """Self-attention shared by all present streams; per-stream projections."""
+    """Self-attention shared by all present streams; per-stream projections. With `layer` (unrolled
+    decoding) `cache` holds every layer's buffer [L, B, S, K, H] and this layer writes its rows in place."""
 
     configs: Sequence[GemmaConfig]
     dtype: jnp.dtype = jnp.float32
