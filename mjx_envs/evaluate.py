@@ -80,17 +80,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 @functools.cache
 def batched_expert_fns(env):
-    """(reset f(rngs[B]) -> (State, ExpertState), step f(State, ExpertState) -> same), both jitted."""
+    """(reset f(rngs[B]) -> (State, ExpertState), step f(State, ExpertState) -> same), batched: the reset
+    and the expert's action are jitted per task, the env step is `batched_step` (its physics compiled
+    once per scene, whatever the task)."""
 
     def reset_one(rng):
         s = env.reset(rng)
         return s, expert.init(env, s)
 
-    def step_one(s, es):
-        action, es = expert.act(env, s, es)
-        return env.step(s, action), es
+    act, env_step = jax.jit(jax.vmap(functools.partial(expert.act, env))), batched_step(env)
 
-    return jax.jit(jax.vmap(reset_one)), jax.jit(jax.vmap(step_one))
+    def step(s, es):
+        action, es = act(s, es)
+        return env_step(s, action), es
+
+    return jax.jit(jax.vmap(reset_one)), step
 
 
 @functools.cache
