@@ -1,8 +1,8 @@
 """MJX tabletop suite on CPU: API, determinism, expert success, GT sketches, MuJoCo C vs MJX, blow-ups.
 
-MJX compiles slowly on CPU, so each task compiles one batched (expert act + env step) function and one
-batched reset, cached per process and used by a single test per task (so pytest-xdist workers never
-compile a task twice).
+MJX compiles slowly on CPU, so each task compiles its batched expert step (`batched_expert_fns`: the
+expert's action, then `batched_step`, whose physics is compiled once per scene) and its batched reset,
+cached per process and used by a single test per task (so pytest-xdist workers never compile a task twice).
 """
 
 import jax
