@@ -29,6 +29,7 @@ steps (`TabletopEnv.max_steps`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -449,9 +450,10 @@ def batched_views(env: TabletopEnv):
     return _VIEWS[key]
 
 
+@functools.cache
 def batched_step(env: TabletopEnv):
     """step(State[B], f32[B, 5]) -> State[B], the batched `env.step` as three jitted parts, the physics
-    from `batched_physics`."""
+    from `batched_physics`; one per env, so the expert's and the agent's rollouts share its compilation."""
     prepare, physics, finish = (
         jax.jit(jax.vmap(env.prepare_step)),
         batched_physics(env),
