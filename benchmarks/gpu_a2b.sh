@@ -6,7 +6,9 @@
 # skips the pi0-style baseline (one training gets the whole GPU); ROWS picks the evaluations. A second
 # call on the same warm machine reuses the data and every export already there. PT_STEPS > 0 first
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
-# stops after stage 1 and its grounding report; S1_EXTRA / S3_EXTRA add stage-1 / stage-3 overrides (both
+# stops after stage 1 and its grounding report; S2_STEPS > 0 trains stage 2 (the reasoning samples alone,
+# tower and expert frozen; S2_END stops it) between stage 1 and stage 3 and reports its sketches open loop;
+# S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 / stage-3 overrides (S3_EXTRA goes to both
 # stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
@@ -49,6 +51,15 @@ print("merged", info["num_episodes"], "episodes")
 EOF
 }
 
+diagnose() {  # $1 = run, $2 = dataset name: open-loop report (held-out vs training episodes)
+  timeout -s INT $(left $END) python - $R $1 $2 > $O/diagnostics_$1_$2.txt 2>&1 <<'EOF'
+import json, sys
+from sketcher_jax.agent import Policy, format_report, open_loop_report
+root, run, data = sys.argv[1:]
+report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{data}", num_samples=64, seed=0)
+print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
+EOF
+}
 train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = config overrides
   if (( ${RESUME:-0} )) && [ "$3" = 3 ]; then el "train $1: resuming from its checkpoint (a previous call on this machine)"
   elif [ -d $R/$1/export ]; then el "train $1: reusing $R/$1/export (a previous call on this machine)"; return
@@ -90,6 +101,14 @@ fi
 if (( ! ${STAGE3:-1} )); then  # STAGE3=0: stage 1 and its grounding report only
   wait; cat $O/grounding_*.txt; el done; exit 0
 fi
+if (( ${S2_STEPS:-0} > 0 )); then  # stage 2: the reasoning-to-sketch samples alone (tower and expert frozen)
+  S2_END=${S2_END:-$(( TRAIN_END / 2 ))}
+  el "train: stage 2 ($S2_STEPS steps, stopped at $S2_END s)"
+  TRAIN_BATCH=${S2_BATCH:-$BATCH} train stage2 $S2_END 2 --config.num_train_steps=$S2_STEPS "${INIT[@]}" \
+    --config.optimizer.frozen="('vision', 'expert')" ${S2_EXTRA:-}
+  INIT=(--config.init_from=$R/stage2/export)
+  [ -s $O/diagnostics_stage2_heldout_${TASKS[0]}.txt ] || diagnose stage2 heldout_${TASKS[0]} &  # its sketches
+fi
 el "train: full$( (( BASELINE )) && echo ' and pi0_baseline side by side') ($STEPS steps, stopped at $TRAIN_END s)"
 train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
@@ -111,15 +130,6 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
   on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
 done
-diagnose() {  # $1 = run, $2 = dataset name: open-loop report (held-out vs training episodes)
-  timeout -s INT $(left $END) python - $R $1 $2 > $O/diagnostics_$1_$2.txt 2>&1 <<'EOF'
-import json, sys
-from sketcher_jax.agent import Policy, format_report, open_loop_report
-root, run, data = sys.argv[1:]
-report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{data}", num_samples=64, seed=0)
-print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
-EOF
-}
 diagnose full heldout_${TASKS[0]} &
 (( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
 (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
