@@ -8,7 +8,7 @@
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
 # stops after stage 1 and its grounding report; S2_STEPS > 0 trains stage 2 (the reasoning samples alone,
 # tower and expert frozen; S2_END stops it) between stage 1 and stage 3 and reports its sketches open loop;
-# S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 / stage-3 overrides (S3_EXTRA goes to both
+# S1_REPORT=0 skips stage 1's grounding report; S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 / stage-3 overrides (S3_EXTRA goes to both
 # stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
@@ -88,7 +88,7 @@ if (( S1_STEPS > 0 )); then
   TRAIN_BATCH=${S1_BATCH:-$BATCH} train stage1 $S1_END 1 --config.num_train_steps=$S1_STEPS \
     --config.data.max_len=${S1_LEN:-320} "${INIT[@]}" ${S1_EXTRA:-}
   INIT=(--config.init_from=$R/stage1/export)
-  [ -s $O/grounding_stage1.txt ] || python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} \
+  [ -s $O/grounding_stage1.txt ] || (( ! ${S1_REPORT:-1} )) || python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} \
     > $O/grounding_stage1.txt 2>&1 <<'EOF' &
 import json, sys
 from sketcher_jax.agent import Policy, format_grounding, grounding_report
