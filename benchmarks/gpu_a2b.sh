@@ -14,7 +14,9 @@
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
 # generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
 # runs from their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates
-# again; stage 0 and stage 1 are reused as the first call left them.
+# again; stage 0 and stage 1 are reused as the first call left them. A call whose END leaves under 30 s
+# after stage 3 skips the evaluations (it only trains; the next resumes). The call stops when stage 0 ran
+# under half its steps before PT_END: every later stage would start from an untrained tower.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
 # finished).
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
@@ -80,6 +82,10 @@ if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to lo
   [ -d $R/pretrain ] && INIT=(--config.init_from=$R/pretrain)
   el "stage 0: $( { grep -o 'mean guess.*' $O/pretrain_vision.txt; grep 'step [0-9]*:\|stopped' $O/pretrain_vision.txt |
     tail -2; } | tr -s '\n ' '  ')"
+  PT_DONE=$(grep -o '"step": [0-9]*' $O/pretrain_vision.txt | tail -1 | grep -o '[0-9]*$')
+  if (( ${PT_DONE:-0} < PT_STEPS / 2 )); then  # later stages on an untrained tower would measure nothing
+    el "stage 0 ran ${PT_DONE:-0} of $PT_STEPS steps before PT_END: stopping (raise PT_END)"; exit 1
+  fi
 fi
 PT_INIT=("${INIT[@]}")
 if (( S1_STEPS > 0 )); then
@@ -114,6 +120,9 @@ train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
 wait
 
+if (( $(left $END) < 30 )); then  # a call that only trains (the next one resumes with RESUME=1 and evaluates)
+  el "eval: skipped, $(left $END) s left before END"; exit 0
+fi
 el "eval: $ENVS held-out envs per task and row ($(left $END) s left; three rows + two diagnostics took about 130 s in GPU call 3, six + two did not finish in 118 s in call 5)"
 ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
