@@ -140,7 +140,7 @@ def test_a_reasoning_and_an_action_part_make_one_update_of_both_losses(model):
     for part in parts:
         _, k_loss = jax.random.split(jax.random.fold_in(jax.random.key(1), state.step))
         loss = lambda p, part=part, k=k_loss: model.loss(p, augmented_batch(part, k, step_cfg), k)[0]  # noqa: E731
-        grads.append(jax.grad(loss)(params))
+        grads.append(jax.jit(jax.grad(loss))(params))
         state, _ = step(state, part, jax.random.key(1))
     want = jax.tree.map(lambda p, a, b: p - (a + b), params, *grads)
     moved = [
