@@ -1,7 +1,7 @@
 """Per-decision latency of the See-Think-Sketch-Act agent: the jitted calls `SketchAgent` makes.
 
     python benchmarks/agent_bench.py [--variant pi0] [--batches 1,64] [--reason-tokens 192] [--iters 5]
-                                     [--compare-scan]
+                                     [--compare-scan] [--profile DIR]
 
 For each batch size: `decide` (sketch rendering onto the reference view + prefill over 3 images and
 the prompt + gate + the gate's decode step), `reason` (KV-cached greedy decode of the reasoning, all
@@ -10,6 +10,8 @@ action chunk, 10 flow steps on the cache). Prints ms per call, reasoning tokens/
 produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameters, random weights.
 The policy runs its layers unrolled (`Policy(unroll_layers=True)`, the default); `--compare-scan` first
 times the same calls at the first batch size with the layers under `nn.scan`, as before issue 15.
+`--profile DIR` traces `decide`, `reason` and `act` at the first batch size and prints where their time
+goes (`trace_summary.py`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import argparse
 import jax
 import numpy as np
 from model_bench import _time  # benchmarks/ is on sys.path when run as a script
+from trace_summary import format_summary, trace_calls
 
 from sketcher_jax.agent import Policy
 from sketcher_jax.models import SketcherModel, get_model_config
@@ -45,7 +48,13 @@ def synthetic_batch(policy: Policy, batch: int, prompt_tokens: int, seed: int = 
 
 
 def bench(
-    variant: str, batches: list[int], reason_tokens: int, prompt_tokens: int, iters: int, unroll: bool = True
+    variant: str,
+    batches: list[int],
+    reason_tokens: int,
+    prompt_tokens: int,
+    iters: int,
+    unroll: bool = True,
+    profile: str | None = None,
 ) -> list[dict]:
     cfg = get_model_config(variant).replace(param_dtype="bfloat16")
     model = SketcherModel(cfg)
@@ -72,6 +81,16 @@ def bench(
         _, lengths = policy.reason(params, cache, logits, key, active, temp)
         act_s = _time(policy.act, params, cache, state, key, iters=iters)
         n = int(np.max(np.asarray(lengths)))
+        profiles = []
+        if profile and b == batches[0]:
+            calls = (
+                ("decide", policy.decide, (params, batch, force)),
+                (f"reason ({n} tokens)", policy.reason, (params, cache, logits, key, active, temp)),
+                ("act", policy.act, (params, cache, state, key)),
+            )
+            for name, fn, args in calls:
+                summary = trace_calls(fn, args, iters, f"{profile}/{name.split()[0]}")
+                profiles.append(format_summary(summary, f"{variant} {name}, batch {b}"))
         rows.append(
             dict(
                 batch=b,
@@ -84,6 +103,7 @@ def bench(
                 sketch_s=decide_s + reason_s,
                 act_ms=1e3 * act_s,
                 peak_gib=(jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**30,
+                profiles=profiles,
             )
         )
     return rows
@@ -97,6 +117,9 @@ def main() -> None:
     ap.add_argument("--prompt-tokens", type=int, default=48)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--compare-scan", action="store_true", help="also time the scanned layers (first batch)")
+    ap.add_argument(
+        "--profile", default=None, help="trace the first batch's calls into this dir, print summaries"
+    )
     a = ap.parse_args()
     dev = jax.devices()[0]
     print(f"device: {dev.device_kind}, jax {jax.__version__}, variant {a.variant} (bf16 params)")
@@ -107,7 +130,7 @@ def main() -> None:
             f"layers under nn.scan, batch {r['batch']}: decide {r['decide_ms']:.1f} ms, "
             f"{r['token_ms']:.2f} ms/token, act {r['act_ms']:.1f} ms"
         )
-    rows = bench(a.variant, batches, a.reason_tokens, a.prompt_tokens, a.iters)
+    rows = bench(a.variant, batches, a.reason_tokens, a.prompt_tokens, a.iters, profile=a.profile)
     print("layers unrolled (the policy's default):")
     print(
         f"{'batch':>5} {'prefix':>6} {'decide ms':>9} {'reason ms':>9} {'tokens':>6} {'ms/token':>8} "
@@ -119,6 +142,9 @@ def main() -> None:
             f"{r['tokens']:>6} {r['token_ms']:>8.2f} {r['tokens_per_s']:>9.0f} {r['sketch_s']:>8.2f} "
             f"{r['act_ms']:>7.1f} {r['peak_gib']:>8.1f}"
         )
+
+    for text in (p for r in rows for p in r["profiles"]):
+        print(text)
 
 
 if __name__ == "__main__":

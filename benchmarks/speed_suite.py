@@ -20,7 +20,9 @@ The rows run one after another; a row's timeout is its share (`WEIGHTS`) of the 
 a row does not use goes to the next ones, and a row that fails or runs out of time loses only itself (what
 it printed before is still parsed: the MJX bench prints one line per env count). The whole stays inside
 `--budget-s` (default 530 s, under 9 minutes with start-up). Writes <out>/<row>.log (each subprocess's
-stdout + stderr), <out>/table.md and <out>/results.json, and prints the table.
+stdout + stderr), <out>/table.md and <out>/results.json, and prints the table. The train and agent rows
+also trace their calls (`--profile`, traces under /tmp, `trace_summary.py`); the summaries of where the
+time goes follow the table under "Profiles".
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ ORDER = ("train", "agent", "serve", "mjx")  # MJX last: it is the likeliest to r
 # shares of the budget, in seconds at 530. The H100 run of 2026-12-21 needed train 81 s, agent 82 s (scanned
 # layers; unrolled ones compile about 2.5x longer on the CPU), serve more than its 101 s (two servers warming
 # up, the batching one for 4 batch sizes), mjx more than 132 s (one compile per env count)
+PROFILES = "/tmp/speed_suite_traces"  # raw traces stay on the machine (too large to bring back)
 WEIGHTS = {"train": 95, "agent": 150, "serve": 140, "mjx": 145}
 
 
@@ -82,6 +85,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
                 "benchmarks/train_bench.py",
                 *("--variant", s["variant"], "--micro", s["micro"], "--global-batch", str(s["global_batch"])),
                 *("--iters", str(s["train_iters"]), "--peak-tflops", str(args.peak_tflops)),
+                *("--profile", f"{PROFILES}/train"),
             ],
             train_env,
         ),
@@ -89,7 +93,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
             [
                 "benchmarks/agent_bench.py",
                 *("--variant", s["variant"], "--batches", batches, "--reason-tokens", "200"),
-                *("--iters", str(s["agent_iters"])),
+                *("--iters", str(s["agent_iters"]), "--profile", f"{PROFILES}/agent"),
                 *(() if args.smoke else ("--compare-scan",)),
             ],
             {},
@@ -380,7 +384,12 @@ def rows_serve(p: dict, run: dict, s: dict) -> list[dict]:
 ROWS = {"train": rows_train, "agent": rows_agent, "serve": rows_serve, "mjx": rows_mjx}
 
 
-def markdown(info: dict, lines: list[dict]) -> str:
+def profiles(text: str) -> list[str]:
+    """The `profile ...:` blocks a row printed (trace_summary.format_summary: a header + indented lines)."""
+    return re.findall(r"^profile .*(?:\n  .*)*", text, flags=re.MULTILINE)
+
+
+def markdown(info: dict, lines: list[dict], logs: dict[str, str] | None = None) -> str:
     dev = f"{info['device']} (jax {info['jax']})"
     out = [
         f"device: {info['device']} ({info['platform']}), jax {info['jax']}, date {info['date']}, "
@@ -392,6 +401,9 @@ def markdown(info: dict, lines: list[dict]) -> str:
     for r in lines:
         cells = (info["date"], dev, r["name"], r["measured"], r["target"], f"**{r['status']}**")
         out.append("| " + " | ".join(cells) + f" | `{r['command']}` |")
+    blocks = [b for text in (logs or {}).values() for b in profiles(text)]
+    if blocks:
+        out += ["", "Profiles (per call; `benchmarks/trace_summary.py`):", "", "```", *blocks, "```"]
     return "\n".join(out)
 
 
@@ -450,7 +462,8 @@ def main() -> int:
         runs[row] = dict(run=run, parsed=parsed)
         lines += ROWS[row](parsed, run, s)
     info["wall_s"] = time.monotonic() - t_start
-    table = markdown(info, lines)
+    logs = {r: Path(runs[r]["run"]["log"]) for r in ("train", "agent") if r in runs}
+    table = markdown(info, lines, {r: p.read_text(errors="replace") for r, p in logs.items() if p.exists()})
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(dict(info=info, rows=lines, runs=runs), indent=1) + "\n")
     print("\n" + table, flush=True)

@@ -3,11 +3,14 @@ loss + the configured optimiser (per-group AdamW via multi_transform, frozen gro
 MultiSteps accumulation), jitted with the state donated, as train.main runs it.
 
     python benchmarks/train_bench.py [--variant pi0] [--micro 8,16,32] [--global-batch 32] [--iters 4]
+                                     [--profile DIR]
 
 For each micro-batch m, accumulation = global / m; prints micro-step time, the time of one optimiser
 update (= accumulation micro-steps), peak device memory, update steps/s and MFU (model FLOPs, remat
 recomputation not counted, against `--peak-tflops`, 989 = H100 SXM dense bf16). Random weights and a
 synthetic half-reasoning / half-action batch whose total length is the config's `data.max_len`.
+`--profile DIR` traces `--iters` micro-steps of the first micro size and prints where their time goes
+(`trace_summary.py`: kernel categories, device idle share, heaviest kernels).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from agent_bench import SKETCH  # benchmarks/ is on sys.path when run as a script
 from model_bench import make_batch
+from trace_summary import format_summary, trace_calls
 
 from configs import stage3
 from sketcher_jax.data.samples import SKETCH_FIELDS, SKETCH_PREFIX
@@ -56,7 +60,27 @@ def raw_batch(model: SketcherModel, batch: int, text_len: int) -> dict:
     return jax.device_put(raw)
 
 
-def bench(variant: str, micros: list[int], global_batch: int, text_len: int, iters: int, peak: float):
+def profile_step(compiled, state, raw: dict, iters: int, logdir: str, title: str):
+    """Trace `iters` micro-steps of the compiled (state-donating) step -> (state after them, summary)."""
+    held = [state]
+
+    def one_step():
+        held[0], metrics = compiled(held[0], raw, jax.random.key(2))
+        return metrics
+
+    summary = format_summary(trace_calls(one_step, (), iters, logdir), title)
+    return held[0], summary
+
+
+def bench(
+    variant: str,
+    micros: list[int],
+    global_batch: int,
+    text_len: int,
+    iters: int,
+    peak: float,
+    profile: str | None = None,
+):
     rows = []
     for m in micros:
         cfg = stage3.get_config(variant)
@@ -91,6 +115,11 @@ def bench(variant: str, micros: list[int], global_batch: int, text_len: int, ite
             rows.append(dict(micro=m, error=f"{type(e).__name__}: {str(e)[:160]}"))
             del state, params
             continue
+        summary = None
+        if profile and m == micros[0]:  # where the micro-step's time goes (trace_summary.py)
+            state, summary = profile_step(
+                compiled, state, raw, iters, f"{profile}/micro{m}", f"{variant} micro-step, micro {m}"
+            )
         micro_s = statistics.median(times)
         update_s = micro_s * cfg.grad_accumulation
         flops = train_flops_per_sample(mcfg, text_len) * m
@@ -106,6 +135,7 @@ def bench(variant: str, micros: list[int], global_batch: int, text_len: int, ite
                 peak_gib=stats.get("peak_bytes_in_use", 0) / 2**30,
                 mfu=flops / micro_s / (peak * 1e12),
                 loss=float(metrics["loss"]),
+                profile=summary,
             )
         )
         del state, params, compiled
@@ -120,6 +150,9 @@ def main() -> None:
     ap.add_argument("--text-len", type=int, default=0, help="0: the config's (data.max_len - images - 1 - H)")
     ap.add_argument("--iters", type=int, default=4)
     ap.add_argument("--peak-tflops", type=float, default=989.0)
+    ap.add_argument(
+        "--profile", default=None, help="trace the first micro size's step into this dir, print a summary"
+    )
     a = ap.parse_args()
     dev = jax.devices()[0]
     print(
@@ -127,9 +160,16 @@ def main() -> None:
         f"global batch {a.global_batch}"
     )
     print(f"{'micro':>5} {'accum':>5} {'micro s':>8} {'update s':>8} {'upd/s':>6} {'peak GiB':>8} {'MFU':>6}")
-    for r in bench(
-        a.variant, [int(x) for x in a.micro.split(",")], a.global_batch, a.text_len, a.iters, a.peak_tflops
-    ):
+    rows = bench(
+        a.variant,
+        [int(x) for x in a.micro.split(",")],
+        a.global_batch,
+        a.text_len,
+        a.iters,
+        a.peak_tflops,
+        a.profile,
+    )
+    for r in rows:
         if "error" in r:
             print(f"{r['micro']:>5} failed: {r['error']}")
             continue
@@ -137,6 +177,10 @@ def main() -> None:
             f"{r['micro']:>5} {r['accum']:>5} {r['micro_s']:>8.3f} {r['update_s']:>8.3f} "
             f"{r['updates_per_s']:>6.2f} {r['peak_gib']:>8.1f} {r['mfu']:>6.1%}"
         )
+
+    for r in rows:
+        if r.get("profile"):
+            print(r["profile"])
 
 
 if __name__ == "__main__":
