@@ -11,7 +11,7 @@ produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameter
 The policy runs its layers unrolled (`Policy(unroll_layers=True)`, the default); `--compare-scan` first
 times the same calls at the first batch size with the layers under `nn.scan`, as before issue 15.
 `--profile DIR` traces `decide`, `reason` and `act` at the first batch size and prints where their time
-goes (`trace_summary.py`).
+goes (`sketcher_jax.profiling`).
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ import argparse
 import jax
 import numpy as np
 from model_bench import _time  # benchmarks/ is on sys.path when run as a script
-from trace_summary import format_summary, trace_calls
 
 from sketcher_jax.agent import Policy
 from sketcher_jax.models import SketcherModel, get_model_config
+from sketcher_jax.profiling import format_summary, trace_calls
 from sketcher_jax.sketch import Sketch
 from sketcher_jax.text import Tokenizer
 

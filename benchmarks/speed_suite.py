@@ -20,9 +20,9 @@ The rows run one after another; a row's timeout is its share (`WEIGHTS`) of the 
 a row does not use goes to the next ones, and a row that fails or runs out of time loses only itself (what
 it printed before is still parsed: the MJX bench prints one line per env count). The whole stays inside
 `--budget-s` (default 530 s, under 9 minutes with start-up). Writes <out>/<row>.log (each subprocess's
-stdout + stderr), <out>/table.md and <out>/results.json, and prints the table. The train and agent rows
-also trace their calls (`--profile`, traces under /tmp, `trace_summary.py`); the summaries of where the
-time goes follow the table under "Profiles".
+stdout + stderr), <out>/table.md and <out>/results.json, and prints the table. The train, agent and mjx
+rows also trace their calls (`--profile`, traces under /tmp, `sketcher_jax.profiling`); the summaries of
+where the time goes follow the table under "Profiles".
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
         "mjx": (
             [
                 *("-m", "mjx_envs.bench", "--task", "tidy_table", "--envs", s["envs"]),
-                *("--steps", str(s["steps"]), "--chunk", str(s["chunk"])),
+                *("--steps", str(s["steps"]), "--chunk", str(s["chunk"]), "--profile", f"{PROFILES}/mjx"),
             ],
             {},
         ),
@@ -385,7 +385,7 @@ ROWS = {"train": rows_train, "agent": rows_agent, "serve": rows_serve, "mjx": ro
 
 
 def profiles(text: str) -> list[str]:
-    """The `profile ...:` blocks a row printed (trace_summary.format_summary: a header + indented lines)."""
+    """The `profile ...:` blocks a row printed (`profiling.format_summary`: a header + indented lines)."""
     return re.findall(r"^profile .*(?:\n  .*)*", text, flags=re.MULTILINE)
 
 
@@ -403,7 +403,7 @@ def markdown(info: dict, lines: list[dict], logs: dict[str, str] | None = None) 
         out.append("| " + " | ".join(cells) + f" | `{r['command']}` |")
     blocks = [b for text in (logs or {}).values() for b in profiles(text)]
     if blocks:
-        out += ["", "Profiles (per call; `benchmarks/trace_summary.py`):", "", "```", *blocks, "```"]
+        out += ["", "Profiles (per call; `sketcher_jax.profiling`):", "", "```", *blocks, "```"]
     return "\n".join(out)
 
 
@@ -462,7 +462,7 @@ def main() -> int:
         runs[row] = dict(run=run, parsed=parsed)
         lines += ROWS[row](parsed, run, s)
     info["wall_s"] = time.monotonic() - t_start
-    logs = {r: Path(runs[r]["run"]["log"]) for r in ("train", "agent") if r in runs}
+    logs = {r: Path(v["run"]["log"]) for r, v in runs.items() if r != "serve"}
     table = markdown(info, lines, {r: p.read_text(errors="replace") for r, p in logs.items() if p.exists()})
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(dict(info=info, rows=lines, runs=runs), indent=1) + "\n")

@@ -10,7 +10,7 @@ update (= accumulation micro-steps), peak device memory, update steps/s and MFU 
 recomputation not counted, against `--peak-tflops`, 989 = H100 SXM dense bf16). Random weights and a
 synthetic half-reasoning / half-action batch whose total length is the config's `data.max_len`.
 `--profile DIR` traces `--iters` micro-steps of the first micro size and prints where their time goes
-(`trace_summary.py`: kernel categories, device idle share, heaviest kernels).
+(`sketcher_jax.profiling`: kernel categories, device idle share, heaviest kernels).
 """
 
 from __future__ import annotations
@@ -24,12 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 from agent_bench import SKETCH  # benchmarks/ is on sys.path when run as a script
 from model_bench import make_batch
-from trace_summary import format_summary, trace_calls
 
 from configs import stage3
 from sketcher_jax.data.samples import SKETCH_FIELDS, SKETCH_PREFIX
 from sketcher_jax.models import SketcherModel, get_model_config
 from sketcher_jax.models.flops import train_flops_per_sample
+from sketcher_jax.profiling import format_summary, trace_calls
 from sketcher_jax.sketch import to_arrays
 from train.optimizer import make_optimizer
 from train.step import StepConfig, TrainState, make_train_step
@@ -116,7 +116,7 @@ def bench(
             del state, params
             continue
         summary = None
-        if profile and m == micros[0]:  # where the micro-step's time goes (trace_summary.py)
+        if profile and m == micros[0]:  # where the micro-step's time goes (sketcher_jax.profiling)
             state, summary = profile_step(
                 compiled, state, raw, iters, f"{profile}/micro{m}", f"{variant} micro-step, micro {m}"
             )

@@ -6,6 +6,8 @@ Prints one table row per env count: physics steps/s (vmapped `mjx.step`, `--step
 and rendered frames/s, a frame being every camera (default ego + wrist) at --width x --height. Without
 --scene/--task it uses `FALLBACK_SCENE_XML` below (tabletop, free objects, movable wrist camera), which the
 tests also use. To switch to the real task scene, pass --task (it calls `mjx_envs.make(NAME)`).
+`--profile DIR` traces the physics and the rendering at the first env count and prints where their time
+goes (`sketcher_jax.profiling`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 
 from mjx_envs._mjx import mjx
 from mjx_envs.render import Renderer
+from sketcher_jax.profiling import format_summary, trace_calls
 
 # Tabletop test scene: floor + table (box) + free box / sphere / capsule and a fixed ellipsoid, all coloured
 # by materials; "ego" is fixed, "wrist" rides a 3-slide "hand" body (position actuators) looking down.
@@ -140,6 +143,7 @@ def main(argv=None) -> None:
     p.add_argument("--no-shadows", action="store_true")
     p.add_argument("--chunk", type=int, default=0, help="render envs in chunks of this size (0: all)")
     p.add_argument("--skip-physics", action="store_true")
+    p.add_argument("--profile", default=None, help="trace the first env count's calls here, print summaries")
     a = p.parse_args(argv)
 
     m = load_scene(a.scene, a.task)
@@ -175,6 +179,12 @@ def main(argv=None) -> None:
             print(f"{n:>6} failed after physics {sps:.0f} steps/s: {type(e).__name__}: {str(e)[:120]}")
             continue
         print(f"{n:>6} {sps:>16.0f} {fps:>10.1f} {fps * len(cams):>10.1f} {1e3 / fps:>9.2f}", flush=True)
+        if a.profile:  # where the time goes, at the first env count only
+            calls = (("render", render),) if a.skip_physics else (("physics", rollout), ("render", render))
+            for name, fn in calls:
+                title = f"{name}, {n} envs" + (f", {a.steps} steps" if name == "physics" else "")
+                print(format_summary(trace_calls(fn, (d,), 2, f"{a.profile}/{name}{n}"), title))
+            a.profile = None
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""benchmarks/trace_summary.py: kernel categories, the per-call summary of a trace (busy time as the union
+"""sketcher_jax.profiling: kernel categories, the per-call summary of a trace (busy time as the union
 of kernel intervals, nested CPU thunks counted once), a real `jax.profiler` trace read back, and the speed
 suite picking the summaries out of a row's log."""
 
@@ -11,7 +11,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import speed_suite  # noqa: E402
-import trace_summary as ts  # noqa: E402
+
+from sketcher_jax import profiling as ts  # noqa: E402
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,6 @@
 """Where a jitted call's time goes: a `jax.profiler` trace of a few calls, summarised per kernel category.
 
-    from trace_summary import trace_calls, format_summary
+    from sketcher_jax.profiling import trace_calls, format_summary
     summary = trace_calls(step, (state, batch, key), iters=3, logdir="/tmp/trace")
     print(format_summary(summary, "pi0 stage-3 update"))
 
@@ -10,7 +10,7 @@ kernels are the events of the device planes' stream lines; on the CPU, the XLA t
 kernel is put in a category by its name (`category`), and the summary reports, per call: wall time,
 device-busy time (the union of the kernels' intervals), idle share (launch gaps and host work), time per
 category and the heaviest kernels. Used by `train_bench.py --profile` and `agent_bench.py --profile`,
-hence by the speed suite's rows (issue 15: a profile next to every result).
+`mjx_envs.bench --profile`, hence by the speed suite's rows (issue 15: a profile next to every result).
 """
 
 from __future__ import annotations
