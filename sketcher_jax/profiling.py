@@ -64,7 +64,7 @@ def kernel_events(path: str) -> list[tuple[str, float, float]]:
         kept = [x for x in lines if x.name.startswith("Stream")] or [x for x in lines if x.name == "XLA Ops"]
         for line in kept:
             out += [(e.name, e.start_ns, e.end_ns) for e in line.events if e.duration_ns > 0]
-    if out:
+    if devices:  # an accelerator's trace: only its kernels count (host thunks there are launches)
         return out
     for plane in data.planes:  # CPU backend: thunks on the host's XLA threads
         if plane.name != "/host:CPU":
@@ -131,5 +131,7 @@ def format_summary(s: dict, title: str) -> str:
         f"(idle {s['idle_share']:.0%}), {s['kernels_per_call']:.0f} kernels per call",
         "  " + ", ".join(f"{k} {v['ms']:.2f} ms ({v['share']:.0%})" for k, v in s["categories"].items()),
     ]
+    if not s["top"]:
+        lines[1] = "  no kernels in the trace (on a GPU: is CUPTI available to the profiler?)"
     lines += [f"  {t['ms']:8.3f} ms  x{t['count']:<5.0f} {t['name'][:90]}" for t in s["top"]]
     return "\n".join(lines)

@@ -42,6 +42,12 @@ def test_summary_counts_overlap_once_and_reports_idle():
     assert [t["name"] for t in s["top"]] == ["gemm_a", "loop_add_fusion"] and s["top"][0]["count"] == 1.0
 
 
+def test_an_empty_trace_says_so():
+    s = ts.summarize([], calls=1, wall_s=0.01)
+    assert s["busy_ms"] == 0 and s["idle_share"] == 1.0 and s["categories"] == {}
+    assert "no kernels in the trace" in ts.format_summary(s, "x")
+
+
 def test_enclosing_thunks_are_dropped():
     events = [("while.1", 0, 10), ("dot.2", 1, 4), ("fusion.3", 5, 9), ("copy.4", 12, 13)]
     assert [e[0] for e in ts._leaves(events)] == ["dot.2", "fusion.3", "copy.4"]
