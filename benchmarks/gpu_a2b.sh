@@ -8,8 +8,9 @@
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
 # stops after stage 1 and its grounding report; S2_STEPS > 0 trains stage 2 (the reasoning samples alone,
 # tower and expert frozen; S2_END stops it) between stage 1 and stage 3 and reports its sketches open loop;
-# S1_REPORT=0 skips stage 1's grounding report; S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 / stage-3 overrides (S3_EXTRA goes to both
-# stage-3 runs; the pi0-style baseline starts from the stage-0 tower too). NOISE=M injects demonstration
+# S1_REPORT=0 skips stage 1's grounding report; S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 /
+# stage-3 overrides (S3_EXTRA goes to both stage-3 runs; the pi0-style baseline starts from the stage-0
+# tower too). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
 # generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3

@@ -167,7 +167,9 @@ def main(argv=None) -> None:
         render = jax.jit(lambda d: jax.lax.map(r.render, d, batch_size=a.chunk))
     else:
         render = jax.jit(jax.vmap(r.render))
-    for n in (int(x) for x in a.envs.split(",")):
+    counts = [int(x) for x in a.envs.split(",")]
+    first = counts[0]
+    for n in counts:
         d = batched_data(m, n)
         d = d.replace(ctrl=jnp.asarray(np.random.default_rng(0).uniform(-0.2, 0.1, (n, m.nu)), jnp.float32))
         sps = fps = float("nan")
@@ -179,12 +181,11 @@ def main(argv=None) -> None:
             print(f"{n:>6} failed after physics {sps:.0f} steps/s: {type(e).__name__}: {str(e)[:120]}")
             continue
         print(f"{n:>6} {sps:>16.0f} {fps:>10.1f} {fps * len(cams):>10.1f} {1e3 / fps:>9.2f}", flush=True)
-        if a.profile:  # where the time goes, at the first env count only
+        if a.profile and n == first:  # where the time goes, at the first env count only
             calls = (("render", render),) if a.skip_physics else (("physics", rollout), ("render", render))
             for name, fn in calls:
                 title = f"{name}, {n} envs" + (f", {a.steps} steps" if name == "physics" else "")
                 print(format_summary(trace_calls(fn, (d,), 2, f"{a.profile}/{name}{n}"), title))
-            a.profile = None
 
 
 if __name__ == "__main__":
