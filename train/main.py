@@ -15,6 +15,7 @@ sharded state, restored from the latest checkpoint (`make_state`), the jitted up
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import logging
@@ -194,6 +195,18 @@ def make_update(
     )
 
 
+def compile_parts(update: Callable, state: TrainState, data_iter, mesh, rng, parts: int) -> None:
+    """Compile the micro-step of every one-mode part (the reasoning part at full length, the action part
+    cut to `data.action_text_len`: different shapes, so two programs) in parallel threads before the
+    loop, instead of one after the other at the loop's first two steps. The batches are peeked and the
+    iterator rewound (`get_state` / `set_state`), so the loop sees the same sequence."""
+    saved = data_iter.get_state()
+    batches = [device_put(next(data_iter), mesh) for _ in range(parts)]
+    data_iter.set_state(saved)
+    with concurrent.futures.ThreadPoolExecutor(parts) as pool:
+        list(pool.map(lambda b: update.lower(state, b, rng).compile(), batches))
+
+
 # -- the loop ------------------------------------------------------------------------------------------------
 
 
@@ -265,6 +278,8 @@ def loop(
     last: dict = {}
     windows, counts = [None] * parts, [0] * parts  # metrics summed on the device since the last log point
     bar = None  # starts after the first step, so that compilation is not counted as a step
+    if parts > 1 and total_micro - start >= parts:
+        compile_parts(update, state, data_iter, mesh, rng, parts)
     try:
         for i in range(start, total_micro):
             state, m = update(state, device_put(next(data_iter), mesh), rng)
