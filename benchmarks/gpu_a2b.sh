@@ -8,9 +8,11 @@
 # pre-trains the vision tower (train.pretrain_vision, stage 0) and starts the next stage from it; STAGE3=0
 # stops after stage 1 and its grounding report; S2_STEPS > 0 trains stage 2 (the reasoning samples alone,
 # tower and expert frozen; S2_END stops it) between stage 1 and stage 3 and reports its sketches open loop;
-# S1_REPORT=0 skips stage 1's grounding report; S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 /
+# S1_REPORT=0 skips stage 1's grounding report (with S1_STEPS, stage 3's `full` answers the same questions
+# after training: grounding_full.txt, what stage 3 kept); S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 /
 # stage-3 overrides (S3_EXTRA goes to both stage-3 runs; the pi0-style baseline starts from the stage-0
-# tower too). NOISE=M injects demonstration
+# tower too). ALT_EXTRA trains a third stage-3 run, `full_alt`, beside `full` with S3_EXTRA + ALT_EXTRA (a
+# controlled comparison: rows full_alt, with its own sketches, and full_alt_gt). NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
 # generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
@@ -63,6 +65,17 @@ report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{da
 print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
 EOF
 }
+grounding() {  # $1 = run: its greedy answers to stage 1's grounding questions (held-out, then training)
+  timeout -s INT $(left $END) python - $R/$1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} \
+    > $O/grounding_$1.txt 2>&1 <<'EOF'
+import json, sys
+from sketcher_jax.agent import Policy, format_grounding, grounding_report
+policy = Policy.load(sys.argv[1])
+for data in sys.argv[2:]:
+    report = grounding_report(policy, data, num_samples=96)
+    print(data, format_grounding(report)); print(json.dumps(report), flush=True)
+EOF
+}
 train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = config overrides
   if (( ${RESUME:-0} )) && [ "$3" = 3 ]; then el "train $1: resuming from its checkpoint (a previous call on this machine)"
   elif [ -d $R/$1/export ]; then el "train $1: reusing $R/$1/export (a previous call on this machine)"; return
@@ -95,15 +108,7 @@ if (( S1_STEPS > 0 )); then
   TRAIN_BATCH=${S1_BATCH:-$BATCH} train stage1 $S1_END 1 --config.num_train_steps=$S1_STEPS \
     --config.data.max_len=${S1_LEN:-320} "${INIT[@]}" ${S1_EXTRA:-}
   INIT=(--config.init_from=$R/stage1/export)
-  [ -s $O/grounding_stage1.txt ] || (( ! ${S1_REPORT:-1} )) || python - $R/stage1/export $R/data/heldout_${TASKS[0]} $R/data/${TASKS[0]} \
-    > $O/grounding_stage1.txt 2>&1 <<'EOF' &
-import json, sys
-from sketcher_jax.agent import Policy, format_grounding, grounding_report
-policy = Policy.load(sys.argv[1])
-for data in sys.argv[2:]:  # held-out, then training episodes
-    report = grounding_report(policy, data, num_samples=96)
-    print(data, format_grounding(report)); print(json.dumps(report), flush=True)
-EOF
+  [ -s $O/grounding_stage1.txt ] || (( ! ${S1_REPORT:-1} )) || grounding stage1 &
 fi
 if (( ! ${STAGE3:-1} )); then  # STAGE3=0: stage 1 and its grounding report only
   wait; cat $O/grounding_*.txt; el done; exit 0
@@ -116,9 +121,10 @@ if (( ${S2_STEPS:-0} > 0 )); then  # stage 2: the reasoning-to-sketch samples al
   INIT=(--config.init_from=$R/stage2/export)
   [ -s $O/diagnostics_stage2_heldout_${TASKS[0]}.txt ] || diagnose stage2 heldout_${TASKS[0]} &  # its sketches
 fi
-el "train: full$( (( BASELINE )) && echo ' and pi0_baseline side by side') ($STEPS steps, stopped at $TRAIN_END s)"
+el "train: full$( (( BASELINE )) && echo ' and pi0_baseline')$([ -n "${ALT_EXTRA:-}" ] && echo ' and full_alt') side by side ($STEPS steps, stopped at $TRAIN_END s)"
 train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
+[ -n "${ALT_EXTRA:-}" ] && train full_alt $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} ${ALT_EXTRA} &
 wait
 
 if (( $(left $END) < 30 )); then  # a call that only trains (the next one resumes with RESUME=1 and evaluates)
@@ -135,16 +141,21 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
   [ $t = ${TASKS[0]} ] || continue
   on gt_upper && ev gt_upper full $t --hitl gt &
   (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
+  [ -n "${ALT_EXTRA:-}" ] && on full_alt && ev full_alt full_alt $t &
+  [ -n "${ALT_EXTRA:-}" ] && on full_alt_gt && ev full_alt_gt full_alt $t --hitl gt &
   (( BASELINE )) && on pi0_baseline_replan && ev pi0_baseline_replan$REPLAN pi0_baseline $t --replan-every $REPLAN &
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
   on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
 done
 diagnose full heldout_${TASKS[0]} &
+(( S1_STEPS > 0 )) && grounding full &  # what stage 3 kept of stage 1's grounding
 (( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
+[ -n "${ALT_EXTRA:-}" ] && diagnose full_alt heldout_${TASKS[0]} &
+[ -n "${ALT_EXTRA:-}" ] && (( S1_STEPS > 0 )) && grounding full_alt &
 (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
 wait
-head -n 12 $O/diagnostics_*.txt
+head -n 12 $O/diagnostics_*.txt; cat $O/grounding_*.txt 2>/dev/null
 python - $O <<'EOF'
 import glob, json, sys
 for f in sorted(glob.glob(f"{sys.argv[1]}/eval_*.json")):

@@ -39,6 +39,9 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     c.model.param_dtype = "float32"
     c.model.remat = "full" if variant == "pi0" else "none"
     c.model.attention = "auto"
+    # True: the flow-matching loss trains only the action expert (it reads the backbone's keys and values
+    # as constants), so acting does not overwrite what the reasoning stages taught the backbone
+    c.model.knowledge_insulation = False
     c.model.num_images = 3  # base view, wrist view, sketch image
 
     c.data = ml_collections.ConfigDict()

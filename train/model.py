@@ -22,6 +22,7 @@ def model_config(cfg: ml_collections.ConfigDict, tokenizer: Tokenizer) -> ModelC
             param_dtype=m.param_dtype,
             remat=m.remat,
             attention=m.attention,
+            knowledge_insulation=bool(m.get("knowledge_insulation", False)),
             num_images=m.num_images,
             vocab_size=vocab,
             bor_id=special.bor,

@@ -30,6 +30,9 @@ class ModelConfig:
       remat: "none", "full" or "dots" rematerialisation of every layer.
       scan: layers under `nn.scan` (one compiled layer body) instead of unrolled.
       attention: "auto" (cuDNN on GPU for half precision, else XLA), "xla" or "cudnn".
+      knowledge_insulation: the action expert reads the backbone's keys and values without training
+        them: the flow-matching loss updates only the expert and the action head, the text loss
+        everything else (what the model computes is unchanged).
     """
 
     vision: siglip.VisionConfig
@@ -48,6 +51,7 @@ class ModelConfig:
     remat: str = "none"
     scan: bool = True
     attention: str = "auto"
+    knowledge_insulation: bool = False
 
     def __post_init__(self):
         check_streams([self.backbone, self.expert])

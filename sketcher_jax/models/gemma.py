@@ -109,14 +109,22 @@ def attention_impl(name: str, dtype, q_len: int = 0, kv_len: int = 0) -> str | N
     return name
 
 
+def _constant_head(x: Array, n: int) -> Array:
+    """x [B, S, ...] with its first n rows under stop_gradient."""
+    return jnp.concatenate([jax.lax.stop_gradient(x[:, :n]), x[:, n:]], axis=1)
+
+
 class Attention(nn.Module):
     """Self-attention shared by all present streams; per-stream projections. With `layer` (unrolled
-    decoding) `cache` holds every layer's buffer [L, B, S, K, H] and this layer writes its rows in place."""
+    decoding) `cache` holds every layer's buffer [L, B, S, K, H] and this layer writes its rows in place.
+    `insulate`: gradients do not flow from the later streams into stream 0 through its keys and values
+    (the forward pass is unchanged)."""
 
     configs: Sequence[GemmaConfig]
     dtype: jnp.dtype = jnp.float32
     param_dtype: jnp.dtype = jnp.float32
     implementation: str = "auto"
+    insulate: bool = False
 
     @nn.compact
     def __call__(self, xs, positions, mask, cache, write_index, layer=None):
@@ -168,14 +176,21 @@ class Attention(nn.Module):
             cv = jax.lax.dynamic_update_slice_in_dim(cache[1], v.astype(cache[1].dtype), write_index, axis=1)
             new_cache, keys, values = (ck, cv), ck.astype(self.dtype), cv.astype(self.dtype)
 
-        out = jax.nn.dot_product_attention(
-            q,
-            keys,
-            values,
-            mask=mask[:, None],
-            scale=1.0,
-            implementation=attention_impl(self.implementation, self.dtype, q.shape[1], keys.shape[1]),
-        )  # [B, T, N, H]
+        T0 = 0 if xs[0] is None else xs[0].shape[1]
+        if self.insulate and cache is None and 0 < T0 < q.shape[1]:
+            # Knowledge insulation: the later streams read stream 0's keys and values as constants, so
+            # their losses train their own weights and not the backbone (or the tower below it).
+            out = jnp.concatenate(
+                [
+                    self._attend(q[:, :T0], keys, values, mask[:, :T0]),
+                    self._attend(
+                        q[:, T0:], _constant_head(keys, T0), _constant_head(values, T0), mask[:, T0:]
+                    ),
+                ],
+                axis=1,
+            )
+        else:
+            out = self._attend(q, keys, values, mask)  # [B, T, N, H]
 
         outs, start = [], 0
         for i, (x, c) in enumerate(zip(xs, self.configs)):
@@ -194,6 +209,17 @@ class Attention(nn.Module):
             start += x.shape[1]
             outs.append(jnp.einsum("BTNH,NHD->BTD", seg, wo.astype(self.dtype)))
         return outs, new_cache
+
+    def _attend(self, q, keys, values, mask):
+        """[B, T, N, H] attention of queries q to keys / values [B, S, K, H] under mask bool[B, T, S]."""
+        return jax.nn.dot_product_attention(
+            q,
+            keys,
+            values,
+            mask=mask[:, None],
+            scale=1.0,
+            implementation=attention_impl(self.implementation, self.dtype, q.shape[1], keys.shape[1]),
+        )
 
 
 class FeedForward(nn.Module):
@@ -234,6 +260,7 @@ class Block(nn.Module):
     dtype: jnp.dtype = jnp.float32
     param_dtype: jnp.dtype = jnp.float32
     implementation: str = "auto"
+    insulate: bool = False
 
     @nn.compact
     def __call__(self, xs, positions, mask, cache, write_index, layer=None):
@@ -242,7 +269,7 @@ class Block(nn.Module):
             for i, x in enumerate(xs)
         ]
         attn, new_cache = Attention(
-            self.configs, self.dtype, self.param_dtype, self.implementation, name="attn"
+            self.configs, self.dtype, self.param_dtype, self.implementation, self.insulate, name="attn"
         )(normed, positions, mask, cache, write_index, layer)
         out = []
         for i, (x, a, c) in enumerate(zip(xs, attn, self.configs)):
@@ -272,6 +299,7 @@ class MixtureOfTransformers(nn.Module):
     remat: str = "none"
     scan: bool = True
     implementation: str = "auto"
+    insulate: bool = False  # knowledge insulation of stream 0 (`Attention`)
 
     def setup(self):
         check_streams(self.configs)
@@ -290,6 +318,7 @@ class MixtureOfTransformers(nn.Module):
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             implementation=self.implementation,
+            insulate=self.insulate,
         )
         if self.scan:
             self.layers = nn.scan(

@@ -78,6 +78,7 @@ class ActionSketcher(nn.Module):
             remat=c.remat,
             scan=c.scan,
             implementation=c.attention,
+            insulate=c.knowledge_insulation,
         )
         # The action head is small and computes in fp32 (as openpi), whatever the trunk's dtype.
         w, f32 = c.expert.width, jnp.float32

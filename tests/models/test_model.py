@@ -206,6 +206,35 @@ def test_overfit_one_batch(model, params, batch):
     assert last["gate_accuracy"] == 1.0 and last["token_accuracy"] == 1.0
 
 
+def test_knowledge_insulation_keeps_the_action_loss_out_of_the_backbone(model, params, batch):
+    """With `knowledge_insulation` the forward pass is unchanged, the flow-matching loss has no gradient in
+    the vision tower or the backbone (only in the expert and the action head), and every other gradient
+    is the plain model's."""
+    from sketcher_jax.models import LossWeights, SketcherModel
+    from sketcher_jax.models.sketcher import param_groups
+
+    insulated = SketcherModel(model.config.replace(knowledge_insulation=True))
+    groups = jax.tree.leaves(param_groups(params))
+
+    def grads(m):
+        def loss(p, text, action):
+            return m.loss(p, batch, jax.random.key(2), LossWeights(text=text, action=action))[0]
+
+        fn = jax.jit(lambda p: [jax.value_and_grad(loss)(p, *w) for w in ((0.0, 1.0), (1.0, 0.0))])
+        return [(float(v), jax.tree.leaves(g)) for v, g in fn(params)]
+
+    (act, act_g), (txt, txt_g) = grads(model)
+    (act_i, act_gi), (txt_i, txt_gi) = grads(insulated)
+    np.testing.assert_allclose([act_i, txt_i], [act, txt], rtol=1e-6)
+    for group, a, ai, t, ti in zip(groups, act_g, act_gi, txt_g, txt_gi, strict=True):
+        np.testing.assert_allclose(np.asarray(ti), np.asarray(t), rtol=1e-4, atol=1e-6)
+        if group == "expert":
+            np.testing.assert_allclose(np.asarray(ai), np.asarray(a), rtol=1e-4, atol=1e-6)
+        else:
+            assert not np.any(np.asarray(ai)), group
+    assert any(np.abs(np.asarray(a)).max() > 0 for g, a in zip(groups, act_g) if g != "expert")
+
+
 def test_bad_config_values():
     tiny = get_model_config("tiny")
     with pytest.raises(ValueError, match="remat"):
