@@ -11,8 +11,10 @@
 # S1_REPORT=0 skips stage 1's grounding report (with S1_STEPS, stage 3's `full` answers the same questions
 # after training: grounding_full.txt, what stage 3 kept); S1_EXTRA / S2_EXTRA / S3_EXTRA add stage-1 / stage-2 /
 # stage-3 overrides (S3_EXTRA goes to both stage-3 runs; the pi0-style baseline starts from the stage-0
-# tower too). ALT_EXTRA trains a third stage-3 run, `full_alt`, beside `full` with S3_EXTRA + ALT_EXTRA (a
-# controlled comparison: rows full_alt, with its own sketches, and full_alt_gt). NOISE=M injects demonstration
+# tower too). ALTS="name=overrides;name2=overrides2" trains more stage-3 runs beside `full`, each from the
+# same export with S3_EXTRA + its overrides (controlled comparisons and the trained ablations, e.g.
+# "ki=--config.model.knowledge_insulation=True;no_spatial=--config.data.spatial_reasoning=False"); ROWS
+# names `name` (its own sketches) and `name_gt` (ground-truth sketches) to evaluate it. NOISE=M injects demonstration
 # noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
 # episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
 # generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
@@ -121,10 +123,11 @@ if (( ${S2_STEPS:-0} > 0 )); then  # stage 2: the reasoning-to-sketch samples al
   INIT=(--config.init_from=$R/stage2/export)
   [ -s $O/diagnostics_stage2_heldout_${TASKS[0]}.txt ] || diagnose stage2 heldout_${TASKS[0]} &  # its sketches
 fi
-el "train: full$( (( BASELINE )) && echo ' and pi0_baseline')$([ -n "${ALT_EXTRA:-}" ] && echo ' and full_alt') side by side ($STEPS steps, stopped at $TRAIN_END s)"
+IFS=';' read -ra ALT <<< "${ALTS:-}"  # "name=overrides" each
+el "train: full$( (( BASELINE )) && echo ' and pi0_baseline') ${ALT[*]%%=*} side by side ($STEPS steps, stopped at $TRAIN_END s)"
 train full $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} &
 (( BASELINE )) && train pi0_baseline $TRAIN_END 3 --config.data.reasoning=False "${PT_INIT[@]}" ${S3_EXTRA:-} &
-[ -n "${ALT_EXTRA:-}" ] && train full_alt $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} ${ALT_EXTRA} &
+for a in "${ALT[@]}"; do train ${a%%=*} $TRAIN_END 3 "${INIT[@]}" ${S3_EXTRA:-} ${a#*=} & done
 wait
 
 if (( $(left $END) < 30 )); then  # a call that only trains (the next one resumes with RESUME=1 and evaluates)
@@ -141,8 +144,10 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
   [ $t = ${TASKS[0]} ] || continue
   on gt_upper && ev gt_upper full $t --hitl gt &
   (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
-  [ -n "${ALT_EXTRA:-}" ] && on full_alt && ev full_alt full_alt $t &
-  [ -n "${ALT_EXTRA:-}" ] && on full_alt_gt && ev full_alt_gt full_alt $t --hitl gt &
+  for a in "${ALT[@]%%=*}"; do
+    on $a && ev $a $a $t &
+    on ${a}_gt && ev ${a}_gt $a $t --hitl gt &
+  done
   (( BASELINE )) && on pi0_baseline_replan && ev pi0_baseline_replan$REPLAN pi0_baseline $t --replan-every $REPLAN &
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
@@ -151,8 +156,10 @@ done
 diagnose full heldout_${TASKS[0]} &
 (( S1_STEPS > 0 )) && grounding full &  # what stage 3 kept of stage 1's grounding
 (( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
-[ -n "${ALT_EXTRA:-}" ] && diagnose full_alt heldout_${TASKS[0]} &
-[ -n "${ALT_EXTRA:-}" ] && (( S1_STEPS > 0 )) && grounding full_alt &
+for a in "${ALT[@]%%=*}"; do
+  diagnose $a heldout_${TASKS[0]} &
+  (( S1_STEPS > 0 )) && grounding $a &
+done
 (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
 wait
 head -n 12 $O/diagnostics_*.txt; cat $O/grounding_*.txt 2>/dev/null
