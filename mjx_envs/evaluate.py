@@ -429,10 +429,11 @@ class _EpisodeLog:
 class GroundTruthSketcher:
     """`on_sketch` callback of the ground-truth upper bound: every reasoning's sketch and subtask text
     become the ground truth of the env's current subtask (observation['gt_sketch'] and ['gt_subtask'],
-    which `evaluate_agent` passes with any `hitl`); without a usable GT sketch the proposal's stays."""
+    which `evaluate_agent` passes with any `hitl`), also where the model's reasoning did not parse;
+    without a usable GT sketch the proposal's stays."""
 
     def __call__(
-        self, env_index: int, observation: Mapping[str, Any], proposed: Sketch
+        self, env_index: int, observation: Mapping[str, Any], proposed: Sketch | None
     ) -> tuple[Sketch | None, str]:
         for key in ("gt_sketch", "gt_subtask"):
             if key not in observation:

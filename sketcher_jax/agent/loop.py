@@ -8,7 +8,8 @@ At every control step every env reads the gate, all together in one batched mode
   * gate <BOR>: decode the reasoning (temporal reasoning, next subtask, spatial reasoning, Visual
     Sketch) with the KV cache, parse and validate it; a malformed or invalid generation is retried
     with sampling up to `retries` times, then the previous sketch is kept (both counted). The human /
-    oracle callback `on_sketch` may replace the sketch. The sketch is then drawn on the current ego
+    oracle callback `on_sketch` may replace the sketch, also one that did not parse (it is asked with
+    the proposal None: a human corrects a failed sketch too). The sketch is then drawn on the current ego
     view, the finished subtask goes to the history, and the env decides again (now with the new
     sketch image and subtask) until it acts; after `max_reasoning_per_step` reasonings in a row the
     action gate is forced (counted). After a fallback the env acts through one executed chunk
@@ -45,15 +46,18 @@ import numpy as np
 from sketcher_jax.agent.policy import Policy
 from sketcher_jax.models.model import keys_per_row
 from sketcher_jax.sketch import Sketch, SketchError, validate
-from sketcher_jax.text import decode_generation
+from sketcher_jax.text import Reasoning, decode_generation
 
 log = logging.getLogger(__name__)
 
 ABLATIONS = ("no_sketch", "task_level")
 
 # on_sketch(env_index, observation, proposed_sketch) -> the sketch to render and act on (None keeps it),
-# or a (sketch, subtask) pair that also replaces the proposed subtask text (subtask None keeps it).
-SketchCallback = Callable[[int, Mapping[str, Any], Sketch], "Sketch | tuple[Sketch, str | None] | None"]
+# or a (sketch, subtask) pair that also replaces the proposed subtask text (subtask None keeps it). The
+# proposal is None where the model's reasoning did not parse; then None keeps the previous sketch.
+SketchCallback = Callable[
+    [int, Mapping[str, Any], "Sketch | None"], "Sketch | tuple[Sketch | None, str | None] | None"
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -330,16 +334,19 @@ class SketchAgent:
             if not pending.any():
                 break
         cnt["reasoning_calls"] += rows
-        cnt["fallbacks"] += pending
         for i in np.flatnonzero(rows):
             m = self.memory[i]
             m.streak += 1
-            if i not in results:  # keep the previous sketch and subtask; act on them for a while
+            r, sketch = results.get(i, (None, None))
+            proposed = r.subtask if r is not None else m.subtask or ""
+            sketch, subtask = self._human(i, sketch, proposed, base[i], wrist[i], state[i], extras, W, H)
+            if sketch is None:  # nothing usable: keep the previous sketch and subtask; act on them a while
+                cnt["fallbacks"][i] += 1
                 m.streak = cfg.max_reasoning_per_step
                 m.hold = self._chunk_len if cfg.fallback_hold is None else cfg.fallback_hold
                 continue
-            r, sketch = results[i]
-            sketch, subtask = self._human(i, sketch, r.subtask, base[i], wrist[i], state[i], extras, W, H)
+            if r is None:  # the callback wrote the sketch the model could not
+                r = Reasoning(temporal="", subtask=subtask, spatial="", sketch=sketch)
             sketch = p.ablation.keep(sketch)
             if subtask != m.subtask:
                 if m.subtask is not None:
@@ -350,9 +357,10 @@ class SketchAgent:
                 continue  # one sketch for the whole task
             m.sketch, m.reference = sketch, base[i].copy()
 
-    def _human(self, i, sketch, subtask, base, wrist, state, extras, W, H) -> tuple[Sketch, str]:
+    def _human(self, i, sketch, subtask, base, wrist, state, extras, W, H) -> tuple[Sketch | None, str]:
         """Runs `on_sketch` for env i: the (sketch, subtask) to use (the proposal where the callback's
-        answer is invalid). observation['proposed_subtask'] is the subtask the model proposed."""
+        answer is invalid; sketch None: the model's did not parse and the callback gave none).
+        observation['proposed_subtask'] is the subtask the model proposed (the current one if none)."""
         if self.on_sketch is None:
             return sketch, subtask
         m = self.memory[i]
@@ -379,7 +387,7 @@ class SketchAgent:
             except (SketchError, TypeError) as e:
                 log.warning("env %d: on_sketch returned an unusable sketch (%s); keeping the proposal", i, e)
                 self.counts["hitl_rejected"][i] += 1
-        self.counts["hitl_corrections"][i] += edited
+        self.counts["hitl_corrections"][i] += edited and sketch is not None
         return sketch, subtask
 
 

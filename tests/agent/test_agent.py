@@ -265,6 +265,32 @@ def test_hitl_callback_sketch_is_what_gets_rendered(policy):
     assert batch["image_mask"][:, 2].tolist() == [False, False, True]
 
 
+def test_hitl_callback_replaces_a_sketch_that_did_not_parse(policy):
+    """A human is asked about a failed reasoning too (proposal None): its sketch and subtask are used and
+    nothing falls back; a callback that gives none keeps the fallback."""
+    seen = []
+
+    def on_sketch(i, observation, proposed):
+        seen.append((i, proposed, observation["proposed_subtask"]))
+        return (OTHER, "fixed") if i == 0 else None
+
+    agent = fresh(
+        policy,
+        [[True, True, False], [False] * 3],
+        {0: ["no fields at all"], 1: ["no fields at all"]},
+        config={"retries": 0},
+        on_sketch=on_sketch,
+    )
+    agent.act(*obs())
+    c = agent.counts
+    assert seen == [(0, None, ""), (1, None, "")]
+    assert c["parse_failures"].tolist() == [1, 1, 0] and c["fallbacks"].tolist() == [0, 1, 0]
+    assert c["hitl_corrections"].tolist() == [1, 0, 0]
+    assert agent.memory[0].sketch == OTHER and agent.memory[0].subtask == "fixed"
+    assert agent.memory[1].sketch is None
+    assert OracleCorrector()(0, {"gt_sketch": GOOD, "gt_subtask": "pick"}, None) == (GOOD, "pick")
+
+
 def test_invalid_hitl_sketch_is_rejected_and_the_proposal_kept(policy):
     outside = Sketch(boxes=((10, 10, 500, 500),))
     agent = fresh(
