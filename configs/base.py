@@ -61,6 +61,10 @@ def get_base_config(variant: str) -> ml_collections.ConfigDict:
     # of only this many text tokens (prompt + gate; the rest of max_len is padding sized for the
     # reasoning), one update over both. 0: mixed batches, full length.
     c.data.action_text_len = 0
+    # Stage 3, with action_text_len > 0: this share of the reasoning part replays the stage-1 corpus of the
+    # same episodes, so the grounding stage 1 taught keeps being trained (stage 3 alone overwrote it on
+    # the GPU: sketch boxes at IoU 0.07 after stage-1 answers at 0.76, RESULTS session 22)
+    c.data.replay_share = 0.0
     c.data.corpora = ()  # stage 1: extra corpus dirs or LLaVA .json/.jsonl files (images relative to it)
     # What the policy sees and predicts (sketcher_jax.data.transforms; stored with the export).
     c.data.state_dims = 6  # leading proprio dims fed to the model (x, y, z, yaw, fingers; no velocities)

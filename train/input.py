@@ -129,16 +129,21 @@ def make_input(
         io=io,
         ablation=Ablation.from_config(cfg.data),
     )
-    pcfg = PipelineConfig(
-        batch_size=local,
-        samples=samples,
-        seed=cfg.seed,
-        num_workers=cfg.data.num_workers,
-        episode_cache=cfg.data.episode_cache,
-        reasoning_weight=cfg.data.reasoning_share if cfg.data.mode_balanced else None,
-        action_text_len=cfg.data.action_text_len,
-        batch_multiple=multiple,
-    )
+    replay = float(cfg.data.get("replay_share", 0.0)) if cfg.stage == 3 else 0.0
+    try:
+        pcfg = PipelineConfig(
+            batch_size=local,
+            samples=samples,
+            seed=cfg.seed,
+            num_workers=cfg.data.num_workers,
+            episode_cache=cfg.data.episode_cache,
+            reasoning_weight=cfg.data.reasoning_share if cfg.data.mode_balanced else None,
+            action_text_len=cfg.data.action_text_len,
+            batch_multiple=multiple,
+            replay_share=replay,
+        )
+    except ValueError as e:
+        raise ConfigError(f"data.{e}") from None
     dataset, epoch_size = stage_dataset(
         cfg.stage,
         path,

@@ -31,7 +31,8 @@ Datasets per stage (`stage_dataset`, what `train.main` calls):
   stage 1: the stage-1 corpus of the episode dataset (built once, cached) + extra corpora (corpus
            directories or LLaVA JSON files), concatenated and reshuffled every epoch;
   stage 2: the episode dataset's reasoning samples only (reasoning-to-sketch);
-  stage 3: `pipeline.make_dataset` (the mode-balanced mix of eq. 1).
+  stage 3: `pipeline.make_dataset` (the mode-balanced mix of eq. 1); with `replay_share`, that share of
+           the reasoning part replays the stage-1 corpus (`replay_stream`).
 Batches are functions of (seed, batch index), as in `pipeline`, so grain's iterator state restores
 exactly and the stream does not depend on the number of workers.
 
@@ -533,6 +534,23 @@ def text_dataset(
     return _finish(ds.map(MakeTextSample(builder)), config)
 
 
+def replay_stream(
+    corpus: CorpusReader, sequences: SequenceBuilder, config: PipelineConfig
+) -> grain.MapDataset:
+    """An endless, seeded, reshuffled-every-epoch stream of `corpus`'s sample dicts, this process's shard
+    (stage 3's replay of the stage-1 corpus, `PipelineConfig.replay_share`)."""
+    index, count = config.shard_index, config.shard_count
+    if index is None or count is None:
+        import jax
+
+        index, count = jax.process_index(), jax.process_count()
+    seed = int(np.random.SeedSequence([config.seed, 1]).generate_state(1)[0])  # not the modes' seeds
+    ds = EpochShuffle(_Indexed(grain.MapDataset.source(corpus)), seed)
+    if count > 1:
+        ds = ds[index::count]
+    return ds.map(MakeTextSample(TextSampleBuilder(sequences, config.samples)))
+
+
 def reasoning_dataset(
     data: str | os.PathLike | EpisodeReader,
     sequences: SequenceBuilder,
@@ -631,18 +649,22 @@ def stage_dataset(
 
     `data` is the episode dataset; stage 1 uses its stage-1 corpus (built at the samples' image size,
     cached in `cache_dir`, default `<data>/../corpora`) plus `corpora`."""
+    cache = Path(cache_dir).expanduser() if cache_dir else Path(os.fspath(data)).parent / "corpora"
+    size = config.samples.image_size
     if stage == 3:
         reader = EpisodeReader(data)
         r, a = sample_refs(reader.info["episodes"], reasoning=config.samples.ablation.reasoning)
-        if config.reasoning_weight >= 1.0:  # a stage-3 config with mode_balanced off: reasoning only
+        if (config.reasoning_weight or 0.0) >= 1.0:  # share 1: reasoning samples only (None: natural)
             return reasoning_dataset(reader, sequences, config), len(r)
-        return make_dataset(reader, sequences, config), len(r) + len(a)
+        replay = None
+        if config.replay_share:
+            corpus = CorpusReader(ensure_corpus(data, cache, image_size=size))
+            replay = replay_stream(corpus, sequences, config)
+        return make_dataset(reader, sequences, config, replay=replay), len(r) + len(a)
     if stage == 2:
         reader = EpisodeReader(data)
         return reasoning_dataset(reader, sequences, config), len(sample_refs(reader.info["episodes"])[0])
     if stage == 1:
-        cache = Path(cache_dir).expanduser() if cache_dir else Path(os.fspath(data)).parent / "corpora"
-        size = config.samples.image_size
         paths = [ensure_corpus(data, cache, image_size=size)]
         paths += [ensure_corpus(c, cache, image_size=size) for c in corpora]
         readers = [CorpusReader(p) for p in paths]
@@ -658,6 +680,7 @@ __all__ = [
     "build_stage1_corpus",
     "ensure_corpus",
     "reasoning_dataset",
+    "replay_stream",
     "stage1_samples",
     "stage_dataset",
     "text_dataset",

@@ -221,6 +221,9 @@ class PipelineConfig:
         consecutive batches (R, A, R, A, ...), the trainer takes one update over both
         (`train.optimizer.micro_steps`), and the step compiles for the two shapes.
       batch_multiple: each part's size is a multiple of this (the devices a batch is split over).
+      replay_share: with `action_text_len`, this share of the reasoning part's samples comes from
+        `make_dataset`'s `replay` stream (stage 3: the stage-1 corpus of the same episodes, so that the
+        grounding stage 1 taught is still trained while stage 3 teaches the sketch format).
     """
 
     batch_size: int
@@ -237,10 +240,17 @@ class PipelineConfig:
     shard_count: int | None = None
     action_text_len: int = 0
     batch_multiple: int = 1
+    replay_share: float = 0.0
 
     def __post_init__(self):
         if self.action_text_len < 0:
             raise ValueError(f"action_text_len must be >= 0, got {self.action_text_len}")
+        if not 0.0 <= self.replay_share < 1.0:
+            raise ValueError(f"replay_share must be in [0, 1), got {self.replay_share}")
+        if self.replay_share and not self.action_text_len:
+            raise ValueError(
+                "replay_share mixes replayed samples into the reasoning part: it needs action_text_len > 0"
+            )
 
 
 def mode_split(batch_size: int, reasoning_weight: float, multiple: int = 1) -> tuple[int, int]:
@@ -264,12 +274,17 @@ def make_dataset(
     config: PipelineConfig,
     *,
     norm_stats: NormStats | None = None,
+    replay: grain.MapDataset | None = None,
 ) -> grain.IterDataset:
     """The batched `IterDataset` of mode-balanced samples of the dataset at `data` (action samples only
     when `config.samples.ablation.reasoning` is off: the pi0-style baseline).
 
-    Norm stats: `norm_stats` if given, else the dataset's (when `config.normalize`).
+    Norm stats: `norm_stats` if given, else the dataset's (when `config.normalize`). `replay`: an endless
+    stream of sample dicts (this process's shard) that `config.replay_share` of the reasoning part is
+    drawn from.
     """
+    if config.replay_share and replay is None:
+        raise ValueError("config.replay_share > 0 needs a replay stream")
     reader = data if isinstance(data, EpisodeReader) else EpisodeReader(data)
     if norm_stats is None and config.normalize:
         norm_stats = policy_norm_stats(reader, config.samples.io, config.samples.action_horizon)
@@ -295,7 +310,12 @@ def make_dataset(
             ds = batch(a).map(trim)
         else:  # equal weights: grain's mix interleaves R, A, R, A, ...
             n_r, n_a = mode_split(config.batch_size, w, config.batch_multiple)
-            ds = grain.MapDataset.mix([batch(r, n_r), batch(a, n_a).map(trim)], weights=[1, 1])
+            r = r.map(make)
+            if config.replay_share:  # sample by sample, so every reasoning part holds about the share
+                share = config.replay_share
+                r = grain.MapDataset.mix([r, replay], weights=[1.0 - share, share])
+            r = r.batch(n_r, drop_remainder=True)
+            ds = grain.MapDataset.mix([r, batch(a, n_a).map(trim)], weights=[1, 1])
     else:
         ds = batch(mode_balanced(list(r_refs), list(a_refs), **mix))
     read = grain.ReadOptions(num_threads=config.num_threads, prefetch_buffer_size=config.prefetch_buffer)

@@ -152,3 +152,44 @@ def test_text_dataset_restore_exact(episodes_dir, sequences, config, tmp_path):
         got = next(restored)
         for k in w:
             np.testing.assert_array_equal(got[k], w[k], err_msg=k)
+
+
+def test_stage3_replays_the_stage1_corpus_in_the_reasoning_part(episodes_dir, sequences, config, tmp_path):
+    """`replay_share`: about that share of every reasoning part is stage-1 corpus samples (one image,
+    no wrist view), the action parts have none, and the stream is deterministic and restores exactly."""
+    cfg = dataclasses.replace(config, batch_size=8, action_text_len=64, replay_share=0.5)
+
+    def stream():
+        ds, _ = corpora.stage_dataset(3, episodes_dir, sequences, cfg, cache_dir=tmp_path / "cache")
+        return iter(ds)
+
+    it = stream()
+    batches = [next(it) for _ in range(12)]
+    replayed = [~b["image_mask"][:, 1] for b in batches]  # text samples fill image slot 0 only
+    assert all(b["is_action"].all() and not r.any() for b, r in zip(batches[1::2], replayed[1::2]))
+    share = np.concatenate(replayed[::2]).mean()
+    assert 0.3 <= share <= 0.7 and all(not b["is_action"].any() for b in batches[::2])
+    replay_rows = np.concatenate([b["loss_mask"][r] for b, r in zip(batches[::2], replayed[::2])])
+    assert replay_rows.sum(1).min() > 1  # each replayed sample has its answer as target
+    restored = stream()
+    for _ in range(5):
+        next(restored)
+    state = restored.get_state()
+    again = stream()
+    again.set_state(state)
+    for want in batches[5:]:
+        got = next(again)
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    with pytest.raises(ValueError, match="needs action_text_len"):
+        dataclasses.replace(config, replay_share=0.5)
+    with pytest.raises(ValueError, match="replay_share must be in"):
+        dataclasses.replace(cfg, replay_share=1.0)
+
+
+def test_stage3_without_mode_balance_mixes_the_natural_proportions(episodes_dir, sequences, config):
+    natural = dataclasses.replace(config, reasoning_weight=None)  # data.mode_balanced=False
+    ds, n = corpora.stage_dataset(3, episodes_dir, sequences, natural)
+    batches = [b for _, b in zip(range(8), iter(ds))]
+    share = np.concatenate([b["is_action"] for b in batches]).mean()
+    assert n == 3 * (3 + S.T) and share > 0.5  # action samples outnumber the reasoning ones
