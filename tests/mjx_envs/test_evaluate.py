@@ -168,7 +168,8 @@ def test_ground_truth_sketcher_needs_the_ground_truth():
 
 def test_attribution_in_the_closed_loop():
     """A scripted agent over 5 envs: env 0 plans right, env 1 names the wrong subtask, env 2 draws off
-    target, env 3 never parses, env 4 never reasons. Then the ground truth replaces every plan."""
+    target, env 3 never parses, env 4 never reasons. Then the ground truth replaces every plan, the
+    one that did not parse included."""
     from tests.agent._scripted import scripted_policy
 
     policy = scripted_policy()
@@ -220,9 +221,10 @@ def test_attribution_in_the_closed_loop():
     assert 0 < m["parse_failure_rate"] <= 1
     script()
     m = evaluate.evaluate_agent(env, policy, n, seed, 2, hitl=GroundTruthSketcher(), chunk=n, progress=False)
-    assert m["failure_causes"] == ["action", "action", "action", "parse_failure", "gate_stuck"]
-    # every accepted plan is replaced (the GT sketch has unrounded coordinates): envs 0, 1 and 2
-    assert m["hitl"] == "GroundTruthSketcher" and m["hitl_corrections"] == 3
+    assert m["failure_causes"] == ["action", "action", "action", "action", "gate_stuck"]
+    # every plan is replaced (the GT sketch has unrounded coordinates): envs 0, 1 and 2, and env 3's
+    # unparsed one, which then does not fall back
+    assert m["hitl"] == "GroundTruthSketcher" and m["hitl_corrections"] == 4 and m["fallbacks"] == 0
     assert np.all(np.asarray(m["subtask_completion"]) == 0.0)  # 2 steps never finish a task
 
 
