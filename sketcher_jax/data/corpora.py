@@ -480,11 +480,7 @@ class MakeTextSample(grain.transforms.Map):
 
 def _finish(ds: grain.MapDataset, config: PipelineConfig) -> grain.IterDataset:
     """Shard over processes, batch (as a MapDataset: batch i depends on i only), threads, workers."""
-    index, count = config.shard_index, config.shard_count
-    if index is None or count is None:
-        import jax
-
-        index, count = jax.process_index(), jax.process_count()
+    index, count = config.process_shard()
     if count > 1:
         ds = ds[index::count]
     ds = ds.batch(config.batch_size, drop_remainder=True)
@@ -539,11 +535,7 @@ def replay_stream(
 ) -> grain.MapDataset:
     """An endless, seeded, reshuffled-every-epoch stream of `corpus`'s sample dicts, this process's shard
     (stage 3's replay of the stage-1 corpus, `PipelineConfig.replay_share`)."""
-    index, count = config.shard_index, config.shard_count
-    if index is None or count is None:
-        import jax
-
-        index, count = jax.process_index(), jax.process_count()
+    index, count = config.process_shard()
     seed = int(np.random.SeedSequence([config.seed, 1]).generate_state(1)[0])  # not the modes' seeds
     ds = EpochShuffle(_Indexed(grain.MapDataset.source(corpus)), seed)
     if count > 1:

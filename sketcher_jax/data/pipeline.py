@@ -252,6 +252,14 @@ class PipelineConfig:
                 "replay_share mixes replayed samples into the reasoning part: it needs action_text_len > 0"
             )
 
+    def process_shard(self) -> tuple[int, int]:
+        """(index, count) of this process's share of the stream: the configured one, else JAX's."""
+        if self.shard_index is None or self.shard_count is None:
+            import jax
+
+            return jax.process_index(), jax.process_count()
+        return self.shard_index, self.shard_count
+
 
 def mode_split(batch_size: int, reasoning_weight: float, multiple: int = 1) -> tuple[int, int]:
     """(reasoning, action) sizes of the two one-mode parts of a batch of `batch_size` samples: the
@@ -290,11 +298,7 @@ def make_dataset(
         norm_stats = policy_norm_stats(reader, config.samples.io, config.samples.action_horizon)
     builder = SampleBuilder(sequences, config.samples, norm_stats if config.normalize else None)
     r_refs, a_refs = sample_refs(reader.info["episodes"], reasoning=config.samples.ablation.reasoning)
-    index, count = config.shard_index, config.shard_count
-    if index is None or count is None:
-        import jax
-
-        index, count = jax.process_index(), jax.process_count()
+    index, count = config.process_shard()
     make = MakeSample(reader, builder, config.episode_cache)
     # Batching the MapDataset (before the iterator) makes each batch a function of its index alone, so
     # the workers of mp_prefetch (which slice the dataset) yield whole batches in order and the stream
