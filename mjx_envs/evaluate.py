@@ -3,6 +3,7 @@
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
     python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
         [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N] [--reference-box]
+        [--ground-sketch]
 
 N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
 With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
@@ -634,6 +635,11 @@ def main(argv=None) -> int:
     p.add_argument("--replan-every", type=int, default=None, help="actions executed per chunk (default H)")
     p.add_argument("--retries", type=int, default=2, help="resampling attempts for a malformed sketch")
     p.add_argument(
+        "--ground-sketch",
+        action="store_true",
+        help="the model re-answers stage 1's box / point questions for each new sketch (agent.grounding)",
+    )
+    p.add_argument(
         "--diagnostics",
         default=None,
         metavar="DATASET_DIR",
@@ -686,7 +692,9 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             a.num_envs,
             a.seed,
             steps,
-            config=AgentConfig(replan_every=a.replan_every, retries=a.retries, ablate=a.ablate),
+            config=AgentConfig(
+                replan_every=a.replan_every, retries=a.retries, ablate=a.ablate, ground_sketch=a.ground_sketch
+            ),
             hitl=hitl,
             chunk=a.chunk,
             progress=not a.no_progress,
@@ -698,7 +706,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             from sketcher_jax.agent import open_loop_report
 
             metrics["open_loop"] = open_loop_report(
-                policy, a.diagnostics, num_samples=a.diagnostics_samples, seed=a.seed
+                policy, a.diagnostics, num_samples=a.diagnostics_samples, seed=a.seed, ground=a.ground_sketch
             )
     with open(a.out, "w") as f:
         json.dump(metrics, f, indent=2)

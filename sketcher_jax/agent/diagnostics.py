@@ -38,17 +38,17 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import re
 from collections.abc import Iterator, Sequence
 
 import jax
 import numpy as np
 
+from sketcher_jax.agent.grounding import ground_sketches, numbers
 from sketcher_jax.agent.policy import Policy
 from sketcher_jax.data.annotate import compare_sketches
 from sketcher_jax.data.corpora import question_role, stage1_samples
 from sketcher_jax.data.episodes import Episode, EpisodeReader
-from sketcher_jax.data.samples import NUM_IMAGES, Plan, SampleBuilder, SampleConfig, resize
+from sketcher_jax.data.samples import Plan, SampleBuilder, SampleConfig, resize
 from sketcher_jax.sketch import Sketch, SketchError, box_iou, validate
 from sketcher_jax.text import decode_generation
 
@@ -192,10 +192,14 @@ def _per_dim(abs_rows: np.ndarray, units) -> dict[str, float]:
     return {name: float(abs_rows[:, d].mean() * s) for d, (name, s) in enumerate(units)}
 
 
-def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int) -> dict:
-    """Gate and greedy-reasoning scores at reasoning samples (see the module docstring)."""
+def _reasoning(
+    policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int, ground: bool = False
+) -> dict:
+    """Gate and greedy-reasoning scores at reasoning samples (see the module docstring); with `ground`,
+    also of the same sketches after `grounding.ground_sketches` (what `AgentConfig.ground_sketch` acts on)."""
     bor, S = policy.model.config.bor_id, policy.image_size
     reasons, failures, exact, scores, got, truths = [], 0, [], [], [], []
+    grounded: dict[str, list] = {"box_iou": [], "point": [], "star": [], "replaced": []}
     axis_errors: dict[str, list] = {"points": [], "star_points": []}  # |x|, |y| of the first of each
     boxes: tuple[list, list] = ([], [])  # IoU of the moved object's box / the reference object's, by index
     for b, rows, n in _batches(moments, batch_size):
@@ -209,6 +213,7 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
         )
         tokens, lengths = np.asarray(tokens), np.asarray(lengths)
         reasons.extend(active[:n])
+        accepted = {}
         for i in np.flatnonzero(active[:n]):
             text, truth = rows[i].target
             try:  # the agent's acceptance test (`SketchAgent._reason`, AgentConfig.clip_sketch)
@@ -219,6 +224,7 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
                 exact.append(False)
                 continue
             exact.append(r.subtask == text)
+            accepted[int(i)] = (r.subtask, sketch)
             scores.append(compare_sketches(sketch, truth))
             for field, errors in axis_errors.items():
                 if getattr(sketch, field) and getattr(truth, field):
@@ -227,6 +233,22 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
                 boxes[i].append(box_iou(sketch.boxes[i], truth_box) if len(sketch.boxes) > i else 0.0)
             got.append(repr(sketch))
             truths.append(repr(truth))
+        if ground and accepted:
+            views = np.stack([m.base for m in rows])
+            for i, (new, replaced) in ground_sketches(policy, views, accepted).items():
+                truth, sketch = rows[i].target[1], accepted[i][1]
+                try:
+                    sketch = policy.ablation.keep(validate(new, S, S, spec=policy.sketch_spec, clip=True))
+                except SketchError:
+                    replaced = 0  # the agent keeps the reasoning's sketch
+                score = compare_sketches(sketch, truth)
+                if truth.boxes:  # trained without boxes (`data.sketch_primitives`): nothing to score
+                    grounded["box_iou"].append(
+                        box_iou(sketch.boxes[0], truth.boxes[0]) if sketch.boxes else 0.0
+                    )
+                grounded["point"].append(score.point_error)
+                grounded["star"].append(score.star_error)
+                grounded["replaced"].append(replaced)
     decoded = len(exact)
     return {
         "n": len(moments),
@@ -242,6 +264,14 @@ def _reasoning(policy: Policy, moments: list[_Moment], key: jax.Array, batch_siz
         "star_error_xy_px": _axis_means(axis_errors["star_points"]),
         "distinct_sketches": len(set(got)) / len(got) if got else None,
         "distinct_truth": len(set(truths)) / len(truths) if truths else None,
+        "grounded": {
+            "box_iou": _mean(grounded["box_iou"]),
+            "point_error_px": _mean(grounded["point"]),
+            "star_error_px": _mean(grounded["star"]),
+            "primitives_replaced": _mean(grounded["replaced"]),
+        }
+        if ground
+        else None,
     }
 
 
@@ -287,10 +317,12 @@ def open_loop_report(
     seed: int = 0,
     batch_size: int = 8,
     units: Sequence[tuple[str, float]] = ACTION_UNITS,
+    ground: bool = False,
 ) -> dict:
     """Open-loop diagnostics (module docstring) of `policy` on held-out `episodes` (a dataset directory
     or episodes): up to `num_samples` action samples (error and swaps) and reasoning samples, drawn
-    with `seed`, run `batch_size` at a time. `units`: report name and scale of each env action dim."""
+    with `seed`, run `batch_size` at a time. `units`: report name and scale of each env action dim.
+    `ground`: the reasoning's sketches are also scored after self-grounding (`reasoning.grounded`)."""
     if num_samples < 1 or batch_size < 1:
         raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
     if isinstance(episodes, (str, os.PathLike)):
@@ -326,13 +358,9 @@ def open_loop_report(
         "num_episodes": len(index),
         "units": [name for name, _ in units],
         "action": {"n": len(action), "mae": _per_dim(errors, units)},
-        "reasoning": _reasoning(policy, reasoning, k_reason, batch_size),
+        "reasoning": _reasoning(policy, reasoning, k_reason, batch_size, ground),
         "swap": _swap(policy, action, env, k_act, batch_size, rng, units),
     }
-
-
-def _numbers(text: str) -> list[float]:
-    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?", text)]
 
 
 def grounding_report(
@@ -354,7 +382,7 @@ def grounding_report(
         raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
     if isinstance(episodes, (str, os.PathLike)):
         episodes = EpisodeReader(episodes)
-    S, bor = policy.image_size, policy.model.config.bor_id
+    S = policy.image_size
     questions = [
         q
         for e in range(len(episodes))
@@ -367,38 +395,13 @@ def grounding_report(
     questions = [questions[i] for i in np.sort(rng.permutation(len(questions))[:num_samples])]
     scores: dict[str, dict[str, list]] = {k: {"score": [], "error": []} for k in ("grounding", "pointing")}
     by_role: dict[str, list] = {}
-    blank = np.zeros((S, S, 3), np.uint8)
-    key = jax.random.key(seed)
-    for b, rows, n in _batches(questions, batch_size):
-        prompts = []
-        for q in rows:
-            seq = policy.sequences.build(
-                num_images=NUM_IMAGES, instruction=q.prompt, history=list(q.history), mode="prefix"
-            )
-            prompts.append({"tokens": seq.tokens, "input_mask": seq.input_mask, "ar_mask": seq.ar_mask})
+    for _, rows, n in _batches(questions, batch_size):
         images = np.stack([resize(np.asarray(q.images[0]), S) for q in rows])
-        blanks = np.stack([blank] * len(rows))
-        no_sketch = np.zeros(len(rows), bool)
-        inputs = policy.batch(
-            images,
-            blanks,
-            blanks,
-            no_sketch,
-            [policy.sketch_fields(None, S, S)] * len(rows),
-            prompts,
-            np.zeros((len(rows), policy.io.state_dims), np.float32),
-        )
-        inputs["image_mask"] = np.stack([~no_sketch, no_sketch, no_sketch], 1)  # stage 1: slot 0 only
-        cache, logits, gate, _ = policy.decide(policy.params, inputs, no_sketch)
-        active = np.asarray(gate) == bor
-        tokens, lengths = policy.reason(
-            policy.params, cache, logits, jax.random.fold_in(key, b), active, np.zeros(len(rows), np.float32)
-        )
-        tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+        answers = policy.answer(images, [q.prompt for q in rows], np.ones(len(rows), bool))
         for i, q in enumerate(rows[:n]):
-            truth = _numbers(q.target)
-            got = _numbers(policy.tokenizer.decode(tokens[i, : max(lengths[i] - 1, 0)].tolist()))
-            ok = bool(active[i]) and len(got) == len(truth)
+            truth = numbers(q.target)
+            got = numbers(answers[i]) if answers[i] is not None else []
+            ok = len(got) == len(truth)
             if q.kind == "grounding":
                 centre = lambda v: np.array([(v[0] + v[2]) / 2, (v[1] + v[3]) / 2])  # noqa: E731
                 scores["grounding"]["score"].append(box_iou(got, truth) if ok else 0.0)
@@ -474,4 +477,10 @@ def format_report(d: dict) -> str:
         f"distinct sketches {num(r.get('distinct_sketches'), 0)} "
         f"(ground truth {num(r.get('distinct_truth'), 0)})"
     )
+    if (g := r.get("grounded")) is not None:
+        lines.append(
+            f"grounded sketches (--ground-sketch): box IoU {num(g['box_iou'], 0)}, point error "
+            f"{num(g['point_error_px'], 0, 1)} px, star error {num(g['star_error_px'], 0, 1)} px, "
+            f"{num(g['primitives_replaced'], 0, 1)} primitives replaced per sketch"
+        )
     return "\n".join(lines)

@@ -9,7 +9,9 @@ At every control step every env reads the gate, all together in one batched mode
     Sketch) with the KV cache, parse and validate it; a malformed or invalid generation is retried
     with sampling up to `retries` times, then the previous sketch is kept (both counted). The human /
     oracle callback `on_sketch` may replace the sketch, also one that did not parse (it is asked with
-    the proposal None: a human corrects a failed sketch too). The sketch is then drawn on the current ego
+    the proposal None: a human corrects a failed sketch too). With `ground_sketch`, the model first
+    answers stage 1's box and point questions for the new subtask and its answers replace the sketch's
+    (`agent.grounding`: self-correction, no ground truth). The sketch is then drawn on the current ego
     view, the finished subtask goes to the history, and the env decides again (now with the new
     sketch image and subtask) until it acts; after `max_reasoning_per_step` reasonings in a row the
     action gate is forced (counted). After a fallback the env acts through one executed chunk
@@ -43,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sketcher_jax.agent.grounding import ground_sketches
 from sketcher_jax.agent.policy import Policy
 from sketcher_jax.models.model import keys_per_row
 from sketcher_jax.sketch import Sketch, SketchError, validate
@@ -75,6 +78,8 @@ class AgentConfig:
       clip_sketch: clamp sketch coordinates that overshoot the image by a little (`validate(clip=)`).
       ablate: None, "no_sketch" (the sketch image shows the view with nothing drawn) or "task_level"
         (only the first sketch of an episode is kept; later reasoning updates the text only).
+      ground_sketch: after each accepted reasoning, ask the model stage 1's box and point questions for
+        its subtask on the current view and put the answers into the sketch (`agent.grounding`).
     """
 
     replan_every: int | None = None
@@ -85,6 +90,7 @@ class AgentConfig:
     fallback_hold: int | None = None
     clip_sketch: bool = True
     ablate: str | None = None
+    ground_sketch: bool = False
 
     def __post_init__(self):
         if self.replan_every is not None and self.replan_every < 1:
@@ -126,6 +132,7 @@ COUNTERS = (
     "hitl_corrections",
     "hitl_rejected",
     "reasoning_tokens",
+    "grounded_primitives",
 )
 TIMERS = ("prefill_s", "reasoning_s", "action_s", "agent_host_s")
 
@@ -333,6 +340,8 @@ class SketchAgent:
                 pending[i] = False
             if not pending.any():
                 break
+        if cfg.ground_sketch and results:
+            self._ground(results, base)
         cnt["reasoning_calls"] += rows
         for i in np.flatnonzero(rows):
             m = self.memory[i]
@@ -356,6 +365,24 @@ class SketchAgent:
             if (cfg.ablate == "task_level" or p.ablation.task_level_sketch) and m.sketch is not None:
                 continue  # one sketch for the whole task
             m.sketch, m.reference = sketch, base[i].copy()
+
+    def _ground(self, results: dict[int, tuple[Reasoning, Sketch]], base: np.ndarray) -> None:
+        """`AgentConfig.ground_sketch`: each accepted sketch in `results` (env -> (reasoning, sketch),
+        updated in place) with the model's answers to the stage-1 questions for its subtask on the
+        current view (`grounding.ground_sketches`). A grounded sketch that does not validate keeps the
+        reasoning's."""
+        p, t, H, W = self.policy, time.perf_counter(), base.shape[1], base.shape[2]
+        items = {i: (r.subtask, sketch) for i, (r, sketch) in results.items()}
+        for i, (new, replaced) in ground_sketches(p, _pad(base, self._call_size), items).items():
+            try:
+                results[i] = (
+                    results[i][0],
+                    validate(new, W, H, spec=p.sketch_spec, clip=self.config.clip_sketch),
+                )
+                self.counts["grounded_primitives"][i] += replaced
+            except SketchError as e:
+                log.debug("env %d: grounded sketch unusable (%s); keeping the reasoning's", i, e)
+        self.timers["reasoning_s"] += time.perf_counter() - t
 
     def _human(self, i, sketch, subtask, base, wrist, state, extras, W, H) -> tuple[Sketch | None, str]:
         """Runs `on_sketch` for env i: the (sketch, subtask) to use (the proposal where the callback's

@@ -250,6 +250,35 @@ class Policy:
             out[key] = np.stack([s[key] for s in sketches])
         return out
 
+    def answer(self, images: np.ndarray, questions: list[str], active: np.ndarray) -> list[str | None]:
+        """Greedy answers to text questions about images u8[B, H, W, 3], asked as stage 1 trains them (the
+        image in slot 0, the other slots masked, no sketch, no history): one `decide` and one `reason`
+        call of B rows; the decoded text per row, None where `active` is False or the gate did not
+        choose to reason."""
+        S, B = self.image_size, len(images)
+        blank, none = np.zeros((B, S, S, 3), np.uint8), np.zeros(B, bool)
+        stats = self.norm_stats.state.dim if self.norm_stats is not None else 1
+        P = self.io.state_dims or stats  # the state is zero (stage 1 has none); any width `io` accepts
+        prompts = [self.prompt(q, (), None) for q in questions]
+        batch = self.batch(
+            images,
+            blank,
+            blank,
+            none,
+            [self.sketch_fields(None, S, S)] * B,
+            prompts,
+            np.zeros((B, P), np.float32),
+        )
+        batch["image_mask"] = np.stack([~none, none, none], 1)  # stage 1: slot 0 only
+        cache, logits, gate, _ = self.decide(self.params, batch, none)
+        active = np.asarray(active, bool) & (np.asarray(gate) == self.model.config.bor_id)
+        tokens, lengths = self.reason(
+            self.params, cache, logits, jax.random.key(0), active, np.zeros(B, np.float32)
+        )
+        tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+        decode = lambda i: self.tokenizer.decode(tokens[i, : max(lengths[i] - 1, 0)].tolist())  # noqa: E731
+        return [decode(i) if active[i] else None for i in range(B)]
+
     # -- jitted model calls ------------------------------------------------------------------------
 
     def _decide(self, params, batch, force_action):

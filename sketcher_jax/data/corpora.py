@@ -89,6 +89,19 @@ def question_role(prompt: str) -> str | None:
     return next((role for role, words in QUESTION_ROLES.items() if prompt.startswith(words)), None)
 
 
+PIXELS = " Answer in pixel coordinates of the image."
+
+
+def question_prompt(role: str, subtask: str) -> str:
+    """Stage 1's box ("... [x1, y1, x2, y2]") or point ("(x, y)") question of `QUESTION_ROLES[role]` for
+    a subtask: the text training asks, and what the agent asks again to ground its own sketch."""
+    if role not in QUESTION_ROLES:
+        raise ValueError(f"unknown question role {role!r}; roles: {sorted(QUESTION_ROLES)}")
+    what = subtask.strip().rstrip(".")
+    ask = " Give its bounding box [x1, y1, x2, y2]." if role.endswith("box") else ""
+    return f"{QUESTION_ROLES[role]} for: {what}.{ask}{PIXELS}"
+
+
 # -- stage-1 samples from annotated episodes ----------------------------------------------------------
 
 
@@ -118,7 +131,6 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
     texts = [s.text.strip().rstrip(".") for s in subs]
     instruction = ep.language_instruction.strip().rstrip(".")
     out: list[TextSample] = []
-    px = " Answer in pixel coordinates of the image."
     for k, sub in enumerate(subs):
         sk = parse(sub.sketch)
         img = resize(ep.base_rgb[sub.keyframe_step], image_size)
@@ -131,22 +143,11 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
         # with `generate --reference-box`)
         for role, (x1, y1, x2, y2) in zip(("object box", "reference box"), sk.boxes):
             box = f"[{_num(x1 * sx)}, {_num(y1 * sy)}, {_num(x2 * sx)}, {_num(y2 * sy)}]"
-            out.append(
-                mk(
-                    f"{QUESTION_ROLES[role]} for: {what}. Give its bounding box [x1, y1, x2, y2].{px}",
-                    box,
-                    "grounding",
-                )
-            )
+            out.append(mk(question_prompt(role, what), box, "grounding"))
         if sk.points:
             x, y = sk.points[0]
-            out.append(
-                mk(
-                    f"{QUESTION_ROLES['grasp point']} for: {what}.{px}",
-                    f"({_num(x * sx)}, {_num(y * sy)})",
-                    "pointing",
-                )
-            )
+            point = f"({_num(x * sx)}, {_num(y * sy)})"
+            out.append(mk(question_prompt("grasp point", what), point, "pointing"))
             out.append(
                 mk(
                     f"In which part of the image is the object for: {what}?",
@@ -156,13 +157,8 @@ def stage1_samples(ep: Episode, *, image_size: int | None = None, source: str = 
             )
         if sk.star_points:
             x, y = sk.star_points[0]
-            out.append(
-                mk(
-                    f"{QUESTION_ROLES['goal point']} for: {what}.{px}",
-                    f"({_num(x * sx)}, {_num(y * sy)})",
-                    "pointing",
-                )
-            )
+            point = f"({_num(x * sx)}, {_num(y * sy)})"
+            out.append(mk(question_prompt("goal point", what), point, "pointing"))
         if sk.points and sk.star_points:
             (x0, y0), (x1_, y1_) = sk.points[0], sk.star_points[0]
             direction = _direction((x1_ - x0) * sx, (y1_ - y0) * sy, tol=0.05 * max(w, h))

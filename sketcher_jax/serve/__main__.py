@@ -53,6 +53,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--action-dim", type=int, help="action dims returned (default: from the norm stats)")
     p.add_argument("--replan-every", type=int, help="actions per returned chunk (default: the horizon)")
     p.add_argument(
+        "--ground-sketch", action="store_true", help="re-ground each new sketch with stage 1's questions"
+    )
+    p.add_argument(
         "--max-reasoning-tokens", type=int, help="reasoning decode budget (default: the text length)"
     )
     p.add_argument("--temperature", type=float, default=0.0, help="reasoning decode temperature")
@@ -103,7 +106,9 @@ def main(argv=None) -> int:
             hard_frame_bytes=max(int(args.max_frame_mb * 2**20), 64 * 2**20),
             default_prompt=args.default_prompt,
             action_dim=args.action_dim,
-            agent=AgentConfig(replan_every=args.replan_every, temperature=args.temperature),
+            agent=AgentConfig(
+                replan_every=args.replan_every, temperature=args.temperature, ground_sketch=args.ground_sketch
+            ),
             seed=args.seed,
             warmup=not args.no_warmup,
             max_batch=args.max_batch,

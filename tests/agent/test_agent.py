@@ -10,6 +10,8 @@ import pytest
 
 from sketcher_jax import checkpoints
 from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy, PolicyError, SketchAgent
+from sketcher_jax.agent.grounding import grounded, questions
+from sketcher_jax.data.corpora import question_prompt
 from sketcher_jax.data.samples import SKETCH_PREFIX, Ablation
 from sketcher_jax.sketch import Sketch, to_arrays
 from sketcher_jax.text import format_reasoning
@@ -321,6 +323,42 @@ def test_ablations(policy):
     agent.act(*obs())
     batch = agent._batch(*obs())
     assert batch["image_mask"][:, 2].all() and not batch[SKETCH_PREFIX + "box_mask"].any()
+
+
+def test_ground_sketch_puts_the_models_answers_to_stage1_questions_into_the_sketch(policy, monkeypatch):
+    """`ground_sketch`: after the reasoning, one batched question call per primitive the sketch has, with
+    stage 1's prompt for the new subtask; answers with the right count of numbers replace the box / grasp
+    point, the arrow is re-anchored, an answer without numbers keeps the reasoning's goal star."""
+    asked, answer = [], policy.answer
+    monkeypatch.setattr(
+        policy,
+        "answer",
+        lambda im, qs, act: asked.append([q for q, a in zip(qs, act) if a]) or answer(im, qs, act),
+    )
+    texts = {0: [reasoning("pick the red block."), "[12, 14, 28, 30]", "(21, 22)", "the goal"]}
+    agent = fresh(policy, [[True, False, False]] * 4 + [[False] * 3], texts, config={"ground_sketch": True})
+    agent.act(*obs())
+    m = agent.memory[0]
+    want = Sketch(
+        boxes=((12, 14, 28, 30),), points=((21, 22),), star_points=((40, 40),), arrows=((21, 22, 40, 40),)
+    )
+    assert m.sketch == want and "Sketch: " + want.to_json() in m.reasoning
+    assert agent.counts["grounded_primitives"].tolist() == [2, 0, 0]
+    assert asked == [
+        [question_prompt(role, "pick the red block")] for role in ("object box", "grasp point", "goal point")
+    ]
+    assert asked[0][0] == (  # the text stage 1 trains on (`corpora.stage1_samples`)
+        "Locate the object to move for: pick the red block. Give its bounding box [x1, y1, x2, y2]. "
+        "Answer in pixel coordinates of the image."
+    )
+    assert agent.memory[1].sketch is None and agent.counts["reasoning_calls"].tolist() == [1, 0, 0]
+    # A second box is the reference object; answers that do not parse leave the sketch as it was.
+    two = Sketch(boxes=((1, 1, 9, 9), (20, 20, 30, 30)), points=((5, 5),))
+    assert grounded(two, {"reference box": "[21, 22, 31, 32]", "grasp point": None}) == (
+        Sketch(boxes=((1, 1, 9, 9), (21, 22, 31, 32)), points=((5, 5),)),
+        1,
+    )
+    assert questions("x", Sketch(points=((1, 2),))).keys() == {"grasp point"}
 
 
 def test_oracle_corrector():

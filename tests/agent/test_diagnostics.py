@@ -144,18 +144,23 @@ def scripted(policy: Policy, texts: list[str]) -> Policy:
     return out
 
 
-def test_reasoning_scores(setup):
-    """Reasoning that writes the plans' targets scores exact match and box IoU 1 with zero point errors;
-    text without a sketch is a parse failure on every sample."""
-    policy, _, episodes = setup
-    builder = policy_samples(policy)
-    targets = []
-    for ep in episodes:  # every reasoning sample, in (episode, step) order as the report takes them
+def _targets(policy, episodes) -> list[str]:
+    """The reasoning target of every reasoning sample, in (episode, step) order as the report takes them."""
+    builder, targets = policy_samples(policy), []
+    for ep in episodes:
         for p in builder.agent_plans(ep):
             text = ep.annotation.subtasks[p.subtask].text
             targets.append(
                 policy.ablation.target(p.temporal, text, p.spatial, builder.model_sketch(ep, p.sketch))
             )
+    return targets
+
+
+def test_reasoning_scores(setup):
+    """Reasoning that writes the plans' targets scores exact match and box IoU 1 with zero point errors;
+    text without a sketch is a parse failure on every sample."""
+    policy, _, episodes = setup
+    targets = _targets(policy, episodes)
     n = len(targets)
     good = open_loop_report(scripted(policy, targets), episodes, num_samples=n, batch_size=BATCH)["reasoning"]
     assert good["n"] == good["decoded"] == n and good["gate_reason_rate"] == 1.0
@@ -179,6 +184,36 @@ def test_reasoning_scores(setup):
     r = bad["reasoning"]
     assert r["parse_failure_rate"] == 1.0 and r["subtask_exact_match"] == 0.0 and r["box_iou"] is None
     assert r["point_error_xy_px"] is None and "point error - px," in format_report(bad)
+
+
+def test_grounded_sketch_scores(setup):
+    """`ground=True` scores the reasoning's sketches again after self-grounding: answers without numbers
+    change nothing; a grasp-point answer moves the point and nothing else (one primitive per sketch)."""
+    policy, _, episodes = setup
+    targets = _targets(policy, episodes)
+    n = len(targets)
+
+    def answering(answer):
+        out = scripted(policy, targets)
+        out.answer = lambda images, questions, active: [answer(q) for q in questions]
+        return open_loop_report(out, episodes, num_samples=n, batch_size=BATCH, ground=True)
+
+    g = answering(lambda q: "I cannot tell")["reasoning"]["grounded"]
+    assert g["box_iou"] == pytest.approx(1.0) and g["primitives_replaced"] == 0.0
+    assert g["point_error_px"] == g["star_error_px"] == pytest.approx(0.0, abs=1e-6)
+    report = answering(lambda q: "(0, 0)" if q.startswith("Point to where to grasp") else "no")
+    r, g = report["reasoning"], report["reasoning"]["grounded"]
+    assert (
+        g["primitives_replaced"] == 1.0 and g["point_error_px"] > 1.0 and g["box_iou"] == pytest.approx(1.0)
+    )
+    assert r["point_error_px"] == pytest.approx(0.0, abs=1e-6)  # the reasoning's own score is unchanged
+    assert "grounded sketches (--ground-sketch)" in format_report(report)
+    assert (
+        open_loop_report(scripted(policy, targets), episodes, num_samples=n, batch_size=BATCH)["reasoning"][
+            "grounded"
+        ]
+        is None
+    )
 
 
 def test_reasoning_scores_each_box_by_its_role(setup):
