@@ -23,7 +23,11 @@
 # after stage 3 skips the evaluations (it only trains; the next resumes). The call stops when stage 0 ran
 # under half its steps before PT_END: every later stage would start from an untrained tower.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
-# finished).
+# finished). EXEC=N executes N actions of every chunk in every row (`--replan-every N`; the full_replan row
+# keeps REPLAN); SEED picks the held-out layouts (default 1000). Rows `full_grounded` / `<alt>_grounded`
+# evaluate with `--ground-sketch` (the model re-answers stage 1's box and point questions for its sketch).
+# DIAG=0 skips the open-loop and grounding reports (closed loop only).
+# The session-23 recipe (place_a2b, 25 % with its own sketches) is benchmarks/a2b_recipe.sh.
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
 set -uo pipefail
@@ -63,7 +67,8 @@ diagnose() {  # $1 = run, $2 = dataset name: open-loop report (held-out vs train
 import json, sys
 from sketcher_jax.agent import Policy, format_report, open_loop_report
 root, run, data = sys.argv[1:]
-report = open_loop_report(Policy.load(f"{root}/{run}/export"), f"{root}/data/{data}", num_samples=64, seed=0)
+policy = Policy.load(f"{root}/{run}/export")  # ground: also its sketches after --ground-sketch
+report = open_loop_report(policy, f"{root}/data/{data}", num_samples=64, seed=0, ground=True)
 print(f"{run} on {data}"); print(format_report(report)); print(json.dumps(report))
 EOF
 }
@@ -134,33 +139,39 @@ if (( $(left $END) < 30 )); then  # a call that only trains (the next one resume
   el "eval: skipped, $(left $END) s left before END"; exit 0
 fi
 el "eval: $ENVS held-out envs per task and row ($(left $END) s left; three rows + two diagnostics took about 130 s in GPU call 3, six + two did not finish in 118 s in call 5)"
+EX=(); [ -n "${EXEC:-}" ] && EX=(--replan-every $EXEC)  # actions executed per chunk in every row
 ev() {  # $1 = row, $2 = run, $3 = task, rest = evaluate options
   timeout -s INT $(left $END) python -m mjx_envs.evaluate --task $3 --policy $R/$2/export --num-envs $ENVS \
-    --chunk $ENVS --seed 1000 --no-progress --out $O/eval_$1_$3.json "${RB[@]}" "${@:4}" > $O/eval_$1_$3.log 2>&1
+    --chunk $ENVS --seed ${SEED:-1000} --no-progress --out $O/eval_$1_$3.json "${RB[@]}" "${EX[@]}" "${@:4}" \
+    > $O/eval_$1_$3.log 2>&1
 }
 on() { [[ " $ROWS " == *" $1 "* ]]; }
 for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison on the others
   on full && ev full full $t --video $O/video --video-envs 2 &
+  on full_grounded && ev full_grounded full $t --ground-sketch &
   [ $t = ${TASKS[0]} ] || continue
   on gt_upper && ev gt_upper full $t --hitl gt &
   (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
   for a in "${ALT[@]%%=*}"; do
     on $a && ev $a $a $t &
     on ${a}_gt && ev ${a}_gt $a $t --hitl gt &
+    on ${a}_grounded && ev ${a}_grounded $a $t --ground-sketch &
   done
   (( BASELINE )) && on pi0_baseline_replan && ev pi0_baseline_replan$REPLAN pi0_baseline $t --replan-every $REPLAN &
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
   on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
 done
-diagnose full heldout_${TASKS[0]} &
-(( S1_STEPS > 0 )) && grounding full &  # what stage 3 kept of stage 1's grounding
-(( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
-for a in "${ALT[@]%%=*}"; do
-  diagnose $a heldout_${TASKS[0]} &
-  (( S1_STEPS > 0 )) && grounding $a &
-done
-(( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
+if (( ${DIAG:-1} )); then  # DIAG=0: closed loop only (the open-loop and grounding reports take GPU time too)
+  diagnose full heldout_${TASKS[0]} &
+  (( S1_STEPS > 0 )) && grounding full &  # what stage 3 kept of stage 1's grounding
+  (( BASELINE )) && diagnose pi0_baseline heldout_${TASKS[0]} &
+  for a in "${ALT[@]%%=*}"; do
+    diagnose $a heldout_${TASKS[0]} &
+    (( S1_STEPS > 0 )) && grounding $a &
+  done
+  (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
+fi
 wait
 head -n 12 $O/diagnostics_*.txt; cat $O/grounding_*.txt 2>/dev/null
 python - $O <<'EOF'
