@@ -54,6 +54,8 @@ def drag(page, start, end):
 def page(browser):
     ctx = browser.new_context(viewport={"width": 1180, "height": 900})
     pg = ctx.new_page()
+    # Generous waits: the agent's first decision and the server share two cores with the other tests.
+    pg.set_default_timeout(120_000)
     errors = []
     pg.on("pageerror", errors.append)
     yield pg
@@ -97,7 +99,7 @@ def test_live_drag_a_box_corner_and_the_agent_acts_on_exactly_that_sketch(page):
         shot(page, "editor_live.png")
         assert worker.is_alive()  # the agent waits for the approval
         page.click("#approve")
-        worker.join(30)
+        worker.join(120)
         assert not worker.is_alive()
         page.wait_for_selector("#live-wait:not(.hidden)")
     finally:
