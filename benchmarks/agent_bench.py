@@ -1,7 +1,7 @@
 """Per-decision latency of the See-Think-Sketch-Act agent: the jitted calls `SketchAgent` makes.
 
     python benchmarks/agent_bench.py [--variant pi0] [--batches 1,64] [--reason-tokens 192] [--iters 5]
-                                     [--compare-scan] [--profile DIR]
+                                     [--compare-scan] [--quantize int8] [--profile DIR]
 
 For each batch size: `decide` (sketch rendering onto the reference view + prefill over 3 images and
 the prompt + gate + the gate's decode step), `reason` (KV-cached greedy decode of the reasoning, all
@@ -10,6 +10,9 @@ action chunk, 10 flow steps on the cache). Prints ms per call, reasoning tokens/
 produce one sketch (decide + reason of `--reason-tokens` tokens). bf16 parameters, random weights.
 The policy runs its layers unrolled (`Policy(unroll_layers=True)`, the default); `--compare-scan` first
 times the same calls at the first batch size with the layers under `nn.scan`, as before issue 15.
+`--quantize int8` also times them at the first batch size with int8 weight-only trunk matrices
+(`Policy(quantize="int8")`) and counts how many greedy reasoning tokens equal the bf16 policy's (random
+weights give near-uniform logits, so this agreement is a lower bound on a trained model's).
 `--profile DIR` traces `decide`, `reason` and `act` at the first batch size and prints where their time
 goes (`sketcher_jax.profiling`).
 """
@@ -55,6 +58,7 @@ def bench(
     iters: int,
     unroll: bool = True,
     profile: str | None = None,
+    quantize: str | None = None,
 ) -> list[dict]:
     cfg = get_model_config(variant).replace(param_dtype="bfloat16")
     model = SketcherModel(cfg)
@@ -66,6 +70,7 @@ def bench(
         max_len=max_len,
         max_reasoning_tokens=reason_tokens,
         unroll_layers=unroll,
+        quantize=quantize,
     )
     params = policy.params
     rows = []
@@ -102,6 +107,7 @@ def bench(
                 tokens_per_s=b * n / reason_s,
                 sketch_s=decide_s + reason_s,
                 act_ms=1e3 * act_s,
+                greedy=np.asarray(policy.reason(params, cache, logits, key, active, temp)[0]),
                 peak_gib=(jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", 0) / 2**30,
                 profiles=profiles,
             )
@@ -117,6 +123,7 @@ def main() -> None:
     ap.add_argument("--prompt-tokens", type=int, default=48)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--compare-scan", action="store_true", help="also time the scanned layers (first batch)")
+    ap.add_argument("--quantize", choices=("int8",), help="also time int8 weight-only trunk (first batch)")
     ap.add_argument(
         "--profile", default=None, help="trace the first batch's calls into this dir, print summaries"
     )
@@ -131,6 +138,16 @@ def main() -> None:
             f"{r['token_ms']:.2f} ms/token, act {r['act_ms']:.1f} ms"
         )
     rows = bench(a.variant, batches, a.reason_tokens, a.prompt_tokens, a.iters, profile=a.profile)
+    if a.quantize:
+        (r,) = bench(a.variant, batches[:1], a.reason_tokens, a.prompt_tokens, a.iters, quantize=a.quantize)
+        ref, got = rows[0]["greedy"], r["greedy"]
+        same = int((ref == got).sum())
+        prefix = int(np.argmin(np.append((ref == got).all(axis=0), False)))  # tokens equal in every row
+        print(
+            f"{a.quantize} weights, batch {r['batch']}: decide {r['decide_ms']:.1f} ms, "
+            f"{r['token_ms']:.2f} ms/token, act {r['act_ms']:.1f} ms; greedy tokens equal to bf16: "
+            f"{same} of {ref.size}, identical prefix {prefix}"
+        )
     print("layers unrolled (the policy's default):")
     print(
         f"{'batch':>5} {'prefix':>6} {'decide ms':>9} {'reason ms':>9} {'tokens':>6} {'ms/token':>8} "

@@ -10,13 +10,17 @@
 #   stage 2   (S2_STEPS > 0) the reasoning-to-sketch samples alone, on S2_DATA (default: the training
 #             episodes; more layouts than stage 3 uses), tower and action expert frozen
 #   stage 3   reasoning part + action part in every update (data.action_text_len), from the last export;
-#             S3_LLM_LR sets the LLM's rate (after stage 2: 1e-4 keeps its sketches, RESULTS session 13)
+#             S3_LLM_LR sets the LLM's rate (after stage 2: 1e-4 keeps its sketches, RESULTS session 13);
+#             S3_EXTRA adds overrides (e.g. "--config.data.replay_share=0.5", the stage-1 replay)
+#   closed loop  EXEC=N executes N actions of every chunk (`--replan-every N`; default the whole chunk)
 # Every phase leaves a marker in $W and is skipped when rerun (train.main resumes from its checkpoint),
 # so an interrupted run goes on where it stopped; each phase logs to $W/<phase>.log. Results:
 # $W/report.txt. The defaults are the best CPU pipeline so far (benchmarks/RESULTS.md, sessions 11-12:
 # 28/64 with ground-truth sketches, 1/64 with its own; more layouts did worse in this step budget).
 #   bash benchmarks/cpu_a2b.sh          (W=runs/cpu_a2b; on 2 cores: data 5 min, stage 0 7, stage 1 32-50,
 #                                        stage 3 44, closed loop and report 15)
+#   S1_STEPS=2500 STEPS=2000 SHARE=0.25 S3_LLM_LR=1e-4 S3_EXTRA="--config.data.replay_share=0.5" EXEC=1 \
+#     bash benchmarks/cpu_a2b.sh        (session 24: the GPU recipe's share, rate and replay, one action per chunk)
 #   S2_STEPS=1200 S2_DATA=runs/a2bl_tr2k S3_LLM_LR=1e-4 bash benchmarks/cpu_a2b.sh   (session 13: + stage 2
 #                                        on 1,981 layouts, 49 min; stage 3 then 30)
 #   EPISODES=8 PT_HELD_OUT=2 PT_STEPS=4 S1_STEPS=2 S2_STEPS=2 STEPS=2 ENVS=2 W=/tmp/smoke bash benchmarks/cpu_a2b.sh   (smoke)
@@ -68,13 +72,15 @@ S3_LR=(); [ -n "${S3_LLM_LR:-}" ] && S3_LR=(--config.optimizer.lr.llm="$S3_LLM_L
 if phase stage3; then
   train stage3 3 --config.init_from="$INIT" --config.num_train_steps="$STEPS" "${S3_LR[@]}" \
     --config.data.tasks="('place_a2b_left',)" --config.data.reasoning_share="$SHARE" --config.data.max_len=528 \
-    --config.data.sketch_state=True --config.augment.point_radius=1.0 --config.data.action_text_len=64
+    --config.data.sketch_state=True --config.augment.point_radius=1.0 --config.data.action_text_len=64 \
+    ${S3_EXTRA:-}
   fin stage3
 fi
+EX=(); [ -n "${EXEC:-}" ] && EX=(--replan-every "$EXEC")
 ev() {  # $1 = row, rest = evaluate options; the same 64 held-out layouts (--seed 1000) for every row
   phase "eval_$1" || return 0
   $PY -m mjx_envs.evaluate --task place_a2b_left --policy "$W/stage3/export" --num-envs "$ENVS" --chunk 16 \
-    --seed 1000 --no-progress --out "$W/eval_$1.json" "${RB[@]}" "${@:2}" | tail -n 2
+    --seed 1000 --no-progress --out "$W/eval_$1.json" "${RB[@]}" "${EX[@]}" "${@:2}" | tail -n 2
   fin "eval_$1"
 }
 ev own

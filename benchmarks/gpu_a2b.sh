@@ -27,6 +27,8 @@
 # keeps REPLAN); SEED picks the held-out layouts (default 1000). Rows `full_grounded` / `<alt>_grounded`
 # evaluate with `--ground-sketch` (the model re-answers stage 1's box and point questions for its sketch).
 # DIAG=0 skips the open-loop and grounding reports (closed loop only).
+# Rows `full_int8` / `<alt>_int8` evaluate with int8 weight-only trunk matrices (`--quantize int8`) and
+# report, open loop on the held-out episodes, how far int8 is from the export's own weights (agreement).
 # The session-23 recipe (place_a2b, 25 % with its own sketches) is benchmarks/a2b_recipe.sh.
 #   source .whl/setup.sh && bash benchmarks/gpu_a2b.sh                       (GPU, defaults below)
 #   VARIANT=tiny SIZE=64 EPISODES=4 HELDOUT=2 STEPS=4 ENVS=2 OUT=/tmp/o bash benchmarks/gpu_a2b.sh   (CPU smoke)
@@ -149,6 +151,7 @@ on() { [[ " $ROWS " == *" $1 "* ]]; }
 for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison on the others
   on full && ev full full $t --video $O/video --video-envs 2 &
   on full_grounded && ev full_grounded full $t --ground-sketch &
+  on full_int8 && ev full_int8 full $t --quantize int8 --diagnostics $R/data/heldout_$t --diagnostics-samples 32 &
   [ $t = ${TASKS[0]} ] || continue
   on gt_upper && ev gt_upper full $t --hitl gt &
   (( BASELINE )) && on pi0_baseline && ev pi0_baseline pi0_baseline $t &
@@ -156,6 +159,7 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
     on $a && ev $a $a $t &
     on ${a}_gt && ev ${a}_gt $a $t --hitl gt &
     on ${a}_grounded && ev ${a}_grounded $a $t --ground-sketch &
+    on ${a}_int8 && ev ${a}_int8 $a $t --quantize int8 --diagnostics $R/data/heldout_$t --diagnostics-samples 32 &
   done
   (( BASELINE )) && on pi0_baseline_replan && ev pi0_baseline_replan$REPLAN pi0_baseline $t --replan-every $REPLAN &
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &

@@ -95,6 +95,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
                 *("--variant", s["variant"], "--batches", batches, "--reason-tokens", "200"),
                 *("--iters", str(s["agent_iters"]), "--profile", f"{PROFILES}/agent"),
                 *(() if args.smoke else ("--compare-scan",)),
+                *("--quantize", "int8"),
             ],
             {},
         ),
@@ -217,9 +218,16 @@ def parse_agent(text: str) -> dict:
     keys = ("batch", "prefix", "decide_ms", "reason_ms", "tokens", "token_ms", "tokens_per_s", "sketch_s")
     keys += ("act_ms", "peak_gib")
     scan = re.search(rf"under nn.scan, batch \d+: decide ({NUM}) ms, ({NUM}) ms/token, act ({NUM}) ms", text)
+    int8 = re.search(
+        rf"int8 weights, batch \d+: decide ({NUM}) ms, ({NUM}) ms/token, act ({NUM}) ms; greedy tokens "
+        rf"equal to bf16: (\d+) of (\d+), identical prefix (\d+)",
+        text,
+    )
+    int8_keys = ("decide_ms", "token_ms", "act_ms", "same", "total", "prefix")
     return dict(
         rows=[dict(zip(keys, r)) for r in _numeric_rows(text, "decide ms", len(keys))],
         scan=scan and dict(zip(("decide_ms", "token_ms", "act_ms"), map(float, scan.groups()))),
+        int8=int8 and dict(zip(int8_keys, map(float, int8.groups()))),
     )
 
 
@@ -251,8 +259,6 @@ PARSERS = {"train": parse_train, "agent": parse_agent, "serve": parse_serve, "mj
 
 def at_least(limit):
     return lambda v: v >= limit
-
-    """One table line: met / not met from `ok(value)` (reported where ok is None), failed without a value."""
 
 
 def _row(name, value, shown, target, ok, run, note=""):
@@ -325,6 +331,25 @@ def rows_agent(p: dict, run: dict, s: dict) -> list[dict]:
     else:
         note = f"layers under nn.scan: {scan['act_ms']:.1f} ms" if scan else ""
         out.append(_row(name, r["act_ms"], f"{r['act_ms']:.1f} ms", "<= 20 ms", lambda v: v <= 20, run, note))
+    q = p.get("int8")
+    if q is not None:  # the same calls with int8 weight-only trunk matrices (`Policy(quantize="int8")`)
+        agree = f"greedy tokens equal to bf16: {q['same']:.0f} of {q['total']:.0f} (random weights)"
+        name = f"reasoning decode, {s['variant']}, batch {b1}, int8 weights: ms per token step"
+        out.append(
+            _row(
+                name,
+                q["token_ms"],
+                f"{q['token_ms']:.2f} ms/token",
+                "<= 2.5 ms/token",
+                lambda v: v <= 2.5,
+                run,
+                agree,
+            )
+        )
+        sec = (q["decide_ms"] + q["token_ms"] * 200) / 1e3
+        name = f"200-token sketch, {s['variant']}, batch {b1}, int8 weights"
+        shown = f"{sec:.3f} s (decide {q['decide_ms']:.1f} ms + 200 x {q['token_ms']:.2f} ms)"
+        out.append(_row(name, sec, shown, "<= 0.5 s", lambda v: v <= 0.5, run))
     return out
 
 

@@ -3,7 +3,7 @@
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
     python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
         [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N] [--reference-box]
-        [--ground-sketch]
+        [--ground-sketch] [--quantize int8]
 
 N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
 With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
@@ -640,6 +640,12 @@ def main(argv=None) -> int:
         help="the model re-answers stage 1's box / point questions for each new sketch (agent.grounding)",
     )
     p.add_argument(
+        "--quantize",
+        choices=("int8",),
+        default=None,
+        help="int8 weight-only Gemma trunk (models.quantize): half the weight read per decoded token",
+    )
+    p.add_argument(
         "--diagnostics",
         default=None,
         metavar="DATASET_DIR",
@@ -675,7 +681,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             p.error(f"--policy must be 'expert' or an export directory; {a.policy!r} is neither")
         if a.diagnostics and not (Path(a.diagnostics) / "dataset_info.json").is_file():
             p.error(f"--diagnostics must be a dataset directory; {a.diagnostics!r} has no dataset_info.json")
-        policy = Policy.load(a.policy)
+        policy = Policy.load(a.policy, quantize=a.quantize)
         hitl = None
         if a.hitl == "oracle":
             hitl = OracleCorrector(a.hitl_tau)
@@ -702,12 +708,23 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             video_envs=a.video_envs,
         )
         metrics["policy"] = str(Path(a.policy).absolute())
+        metrics["quantize"] = a.quantize
         if a.diagnostics:
             from sketcher_jax.agent import open_loop_report
 
             metrics["open_loop"] = open_loop_report(
                 policy, a.diagnostics, num_samples=a.diagnostics_samples, seed=a.seed, ground=a.ground_sketch
             )
+            if a.quantize:  # how far the quantised policy is from the export's own weights
+                from sketcher_jax.agent import agreement_report
+
+                metrics["open_loop"]["agreement"] = agreement_report(
+                    Policy.load(a.policy),
+                    policy,
+                    a.diagnostics,
+                    num_samples=a.diagnostics_samples,
+                    seed=a.seed,
+                )
     with open(a.out, "w") as f:
         json.dump(metrics, f, indent=2)
     lo, hi = metrics["success_ci95"]

@@ -64,3 +64,23 @@ def test_a_real_trace_is_read_back(tmp_path):
     assert text.startswith("profile tanh of a matmul: ")
     log = "timing table\n" + text + "\nwrote table\n"
     assert speed_suite.profiles(log) == [text]
+
+
+def test_the_suite_reads_the_agent_bench_with_int8_weights():
+    """agent_bench's `--quantize int8` line (tiny, on this CPU) becomes the suite's two int8 rows."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "benchmarks/agent_bench.py", "--variant", "tiny", "--batches", "1"]
+    cmd += ["--reason-tokens", "8", "--iters", "1", "--quantize", "int8"]
+    out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    parsed = speed_suite.parse_agent(out.stdout)
+    q = parsed["int8"]
+    assert q is not None and q["total"] == 8 and 0 <= q["same"] <= 8 and q["token_ms"] > 0
+    run = dict(timed_out=False, rc=0, wall_s=1.0, log="agent.log", command="agent_bench")
+    s = dict(variant="tiny", agent_batches=(1, 1))
+    rows = {r["name"]: r for r in speed_suite.rows_agent(parsed, run, s)}
+    decode = rows["reasoning decode, tiny, batch 1, int8 weights: ms per token step"]
+    assert decode["value"] == q["token_ms"] and decode["status"] in ("met", "not met")
+    assert "200-token sketch, tiny, batch 1, int8 weights" in rows

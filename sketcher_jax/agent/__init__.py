@@ -2,6 +2,7 @@
 loop with sketch fallback, human-in-the-loop correction, and open-loop diagnostics."""
 
 from sketcher_jax.agent.diagnostics import (
+    agreement_report,
     format_grounding,
     format_report,
     grounding_report,
@@ -21,6 +22,7 @@ __all__ = [
     "Policy",
     "PolicyError",
     "SketchAgent",
+    "agreement_report",
     "format_grounding",
     "format_report",
     "grounding_report",

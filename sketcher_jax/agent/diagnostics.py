@@ -309,6 +309,45 @@ def _swap(
     return out
 
 
+def sample_moments(
+    policy: Policy,
+    episodes: Sequence[Episode] | EpisodeReader,
+    num_samples: int,
+    rng: np.random.Generator,
+    action_dims: int | None = None,
+) -> tuple[list[_Moment], list[_Moment]]:
+    """Up to `num_samples` action moments (any step, the memory of the plan in force) and reasoning
+    moments (a plan's first step, the memory of the plans before, the plan as target), drawn with
+    `rng`; `action_dims`: the env action dims every episode must have."""
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    index = _index(episodes)
+    if not index:
+        raise ValueError("the diagnostics need at least one episode")
+    acts = _choose(rng, [(e, t) for e, (T, _) in enumerate(index) for t in range(T)], num_samples)
+    reas = _choose(rng, [(e, t) for e, (_, steps) in enumerate(index) for t in steps], num_samples)
+    builder, wanted = policy_samples(policy), set(reas)
+    action, reasoning = [], []
+    for e in sorted({e for e, _ in acts} | {e for e, _ in reas}):
+        ep = episodes[e]
+        if action_dims is not None and ep.action.shape[1] != action_dims:
+            raise ValueError(f"episode {e} has {ep.action.shape[1]} action dims, expected {action_dims}")
+        plans = builder.agent_plans(ep)
+        first = plans[0] if plans else None
+        for t in (t for i, t in acts if i == e):
+            held = [p for p in plans if p.step <= t]
+            action.append(_moment(policy, builder, ep, e, t, held[-1] if held else None, first))
+        for i, p in enumerate(plans):
+            if (e, p.step) in wanted:  # steps the policy's ablation plans nothing at are skipped
+                memory = plans[i - 1] if i else None
+                reasoning.append(_moment(policy, builder, ep, e, p.step, memory, first, target=p))
+    return action, reasoning
+
+
+def _episodes(episodes: str | os.PathLike | Sequence[Episode]) -> Sequence[Episode] | EpisodeReader:
+    return EpisodeReader(episodes) if isinstance(episodes, (str, os.PathLike)) else episodes
+
+
 def open_loop_report(
     policy: Policy,
     episodes: str | os.PathLike | Sequence[Episode],
@@ -323,43 +362,73 @@ def open_loop_report(
     or episodes): up to `num_samples` action samples (error and swaps) and reasoning samples, drawn
     with `seed`, run `batch_size` at a time. `units`: report name and scale of each env action dim.
     `ground`: the reasoning's sketches are also scored after self-grounding (`reasoning.grounded`)."""
-    if num_samples < 1 or batch_size < 1:
-        raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
-    if isinstance(episodes, (str, os.PathLike)):
-        episodes = EpisodeReader(episodes)
-    index = _index(episodes)
-    if not index:
-        raise ValueError("open_loop_report needs at least one episode")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    episodes = _episodes(episodes)
     rng = np.random.default_rng(seed)
-    acts = _choose(rng, [(e, t) for e, (T, _) in enumerate(index) for t in range(T)], num_samples)
-    reas = _choose(rng, [(e, t) for e, (_, steps) in enumerate(index) for t in steps], num_samples)
-    builder, wanted = policy_samples(policy), set(reas)
-    action, reasoning = [], []
-    for e in sorted({e for e, _ in acts} | {e for e, _ in reas}):
-        ep = episodes[e]
-        if ep.action.shape[1] != len(units):
-            raise ValueError(
-                f"episode {e} has {ep.action.shape[1]} action dims, `units` names {len(units)}: {units}"
-            )
-        plans = builder.agent_plans(ep)
-        first = plans[0] if plans else None
-        for t in (t for i, t in acts if i == e):
-            held = [p for p in plans if p.step <= t]
-            action.append(_moment(policy, builder, ep, e, t, held[-1] if held else None, first))
-        for i, p in enumerate(plans):
-            if (e, p.step) in wanted:  # steps the policy's ablation plans nothing at are skipped
-                memory = plans[i - 1] if i else None
-                reasoning.append(_moment(policy, builder, ep, e, p.step, memory, first, target=p))
+    action, reasoning = sample_moments(policy, episodes, num_samples, rng, len(units))
     k_act, k_reason = jax.random.split(jax.random.key(seed))
     A, states = len(units), np.stack([m.state for m in action])
     env = policy.env_actions(_chunks(policy, action, k_act, batch_size), A, states)
     errors = np.concatenate([np.abs(c[: len(m.expert)] - m.expert) for c, m in zip(env, action)])
     return {
-        "num_episodes": len(index),
+        "num_episodes": len(_index(episodes)),
         "units": [name for name, _ in units],
         "action": {"n": len(action), "mae": _per_dim(errors, units)},
         "reasoning": _reasoning(policy, reasoning, k_reason, batch_size, ground),
         "swap": _swap(policy, action, env, k_act, batch_size, rng, units),
+    }
+
+
+def _greedy(policy: Policy, moments: list[_Moment], key: jax.Array, batch_size: int):
+    """(gate ids i32[N], greedy reasoning token lists) at `moments`, every row decoded."""
+    gates, texts = [], []
+    for b, rows, n in _batches(moments, batch_size):
+        cache, logits, gate, _ = policy.decide(
+            policy.params, _inputs(policy, rows), np.zeros(len(rows), bool)
+        )
+        every, greedy = np.ones(len(rows), bool), np.zeros(len(rows), np.float32)
+        tokens, lengths = policy.reason(
+            policy.params, cache, logits, jax.random.fold_in(key, b), every, greedy
+        )
+        tokens, lengths = np.asarray(tokens), np.asarray(lengths)
+        gates.extend(np.asarray(gate)[:n])
+        texts.extend(tokens[i, : lengths[i]].tolist() for i in range(n))
+    return np.array(gates), texts
+
+
+def agreement_report(
+    reference: Policy,
+    other: Policy,
+    episodes: str | os.PathLike | Sequence[Episode],
+    *,
+    num_samples: int = 64,
+    seed: int = 0,
+    batch_size: int = 8,
+) -> dict:
+    """How closely `other` (the same export under `quantize="int8"`, say) reproduces `reference` at the
+    held-out moments `open_loop_report` draws with `seed`: the gate's choice, the greedy reasoning
+    (identical token sequences, and the share of the reference's tokens matched position by position),
+    and the action chunk (mean |difference| in model space, same flow noise, next to the reference
+    chunks' own spread over the samples: their mean |deviation| from the mean chunk)."""
+    episodes = _episodes(episodes)
+    action, reasoning = sample_moments(reference, episodes, num_samples, np.random.default_rng(seed))
+    key = jax.random.key(seed)
+    (g_ref, t_ref), (g_oth, t_oth) = (_greedy(p, reasoning, key, batch_size) for p in (reference, other))
+    matched = sum(sum(a == b for a, b in zip(r, o)) for r, o in zip(t_ref, t_oth))
+    c_ref, c_oth = (_chunks(p, action, key, batch_size) for p in (reference, other))
+    return {
+        "reasoning": {
+            "n": len(reasoning),
+            "gate_agreement": _mean(g_ref == g_oth),
+            "identical": _mean([r == o for r, o in zip(t_ref, t_oth)]),
+            "token_agreement": matched / max(sum(map(len, t_ref)), 1),
+        },
+        "action": {
+            "n": len(action),
+            "chunk_mae": float(np.abs(c_ref - c_oth).mean()),
+            "chunk_spread": float(np.abs(c_ref - c_ref.mean(axis=0)).mean()),
+        },
     }
 
 
@@ -380,8 +449,7 @@ def grounding_report(
     not reason) counts as unparsed."""
     if num_samples < 1 or batch_size < 1:
         raise ValueError(f"num_samples and batch_size must be >= 1, got {num_samples}, {batch_size}")
-    if isinstance(episodes, (str, os.PathLike)):
-        episodes = EpisodeReader(episodes)
+    episodes = _episodes(episodes)
     S = policy.image_size
     questions = [
         q
@@ -483,4 +551,17 @@ def format_report(d: dict) -> str:
             f"{num(g['point_error_px'], 0, 1)} px, star error {num(g['star_error_px'], 0, 1)} px, "
             f"{num(g['primitives_replaced'], 0, 1)} primitives replaced per sketch"
         )
+    if (q := d.get("agreement")) is not None:
+        lines.append(format_agreement(q))
     return "\n".join(lines)
+
+
+def format_agreement(d: dict, name: str = "int8 weights") -> str:
+    """`agreement_report`'s dict as one line."""
+    r, a = d["reasoning"], d["action"]
+    return (
+        f"{name} vs float: gate {r['gate_agreement']:.3f}, reasoning identical {r['identical']:.3f} "
+        f"(tokens {r['token_agreement']:.3f}) over {r['n']} samples; chunk |difference| "
+        f"{a['chunk_mae']:.4f} against a spread of {a['chunk_spread']:.4f} over {a['n']} samples (model "
+        "space)"
+    )

@@ -15,6 +15,8 @@ Inference runs the layers unrolled (`unroll_layers`, on by default): a model tra
 gets its stacked layer parameters split once, when `params` is set, and the decode loop then reads each
 layer's weights in place instead of slicing them out of the stack at every token (`small` on 2 CPU
 cores: 42 -> 7.7 ms per reasoning token; benchmarks/RESULTS.md, issue 15). Always pass `policy.params`.
+`quantize="int8"` stores the Gemma trunk's matrices as int8 with per-channel scales
+(`models.quantize`): half the weight read per decoded token.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from sketcher_jax.data.samples import (
 from sketcher_jax.data.transforms import PolicyIO
 from sketcher_jax.model_inputs import model_batch
 from sketcher_jax.models import ModelConfig, SketcherModel
+from sketcher_jax.models.quantize import check_mode, quantize_params
 from sketcher_jax.sketch import Sketch, SketchSpec, to_arrays
 from sketcher_jax.text import SequenceBuilder, Tokenizer
 from sketcher_jax.text.tokenizer import PALIGEMMA_SPECIAL
@@ -99,6 +102,7 @@ class Policy:
         io: PolicyIO | None = None,
         ablation: Ablation | None = None,
         unroll_layers: bool = True,
+        quantize: str | None = None,
     ):
         c = model.config
         if c.num_images != NUM_IMAGES:
@@ -106,6 +110,10 @@ class Policy:
                 f"the agent feeds {NUM_IMAGES} images (base, wrist, sketch); the model takes {c.num_images}"
             )
         self._unroll = unroll_layers and c.scan
+        try:
+            self.quantize = check_mode(quantize)
+        except ValueError as e:
+            raise PolicyError(str(e)) from None
         self.model = SketcherModel(c.replace(scan=False)) if self._unroll else model
         self.params, self.tokenizer = params, tokenizer
         self.sequences = SequenceBuilder(
@@ -167,9 +175,12 @@ class Policy:
 
     @params.setter
     def params(self, params) -> None:
-        """Accepts the trained (scanned) layout; splits the stacked layers when unrolling."""
+        """Accepts the trained (scanned) layout; splits the stacked layers when unrolling and quantises
+        the trunk's matrices under `quantize`."""
         if self._unroll and params is not None:
             params = unflatten(unstack_layers(flatten(params), self.model.config))
+        if self.quantize and params is not None:
+            params = quantize_params(params, self.quantize)
         self._params = params
 
     # -- host-side conversions -------------------------------------------------------------------

@@ -13,6 +13,9 @@ KV cache: `k, v` are f32/bf16[layers, B, S, K, H]. A call with a cache either at
 `concat(cache, new)` without changing it (`write_index=None`, used by action sampling), or
 writes the new keys into the fixed-size buffer at `write_index` and attends to the buffer
 (reasoning decode). The caller supplies the boolean attention mask over the keys.
+
+Weights may be `quantize.Int8Weight`s (int8 weight-only inference, `quantize_params`): every matrix is
+read through `dequantize`, which is a plain cast for float weights.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from sketcher_jax.models.common import Array, logical_param, remat_policy
+from sketcher_jax.models.quantize import dequantize, take_rows
 
 REMAT_POLICIES = ("none", "full", "dots")
 
@@ -152,8 +156,8 @@ class Attention(nn.Module):
                 self.param_dtype,
             )
             x = x.astype(self.dtype)
-            qs.append(jnp.einsum("BTD,NDH->BTNH", x, wq.astype(self.dtype)))
-            kv = jnp.einsum("BSD,CKDH->CBSKH", x, wkv.astype(self.dtype))
+            qs.append(jnp.einsum("BTD,NDH->BTNH", x, dequantize(wq, self.dtype)))
+            kv = jnp.einsum("BSD,CKDH->CBSKH", x, dequantize(wkv, self.dtype))
             ks.append(kv[0])
             vs.append(kv[1])
         q = apply_rope(jnp.concatenate(qs, axis=1), positions) * jnp.asarray(H**-0.5, self.dtype)
@@ -207,7 +211,7 @@ class Attention(nn.Module):
             )
             seg = out[:, start : start + x.shape[1]]
             start += x.shape[1]
-            outs.append(jnp.einsum("BTNH,NHD->BTD", seg, wo.astype(self.dtype)))
+            outs.append(jnp.einsum("BTNH,NHD->BTD", seg, dequantize(wo, self.dtype)))
         return outs, new_cache
 
     def _attend(self, q, keys, values, mask):
@@ -248,9 +252,9 @@ class FeedForward(nn.Module):
             ("mlp", "embed"),
             self.param_dtype,
         )
-        h = jnp.einsum("BTD,CDF->CBTF", x.astype(self.dtype), w_gating.astype(self.dtype))
+        h = jnp.einsum("BTD,CDF->CBTF", x.astype(self.dtype), dequantize(w_gating, self.dtype))
         h = jax.nn.gelu(h[0], approximate=True) * h[1]
-        return jnp.einsum("BTF,FD->BTD", h, w_linear.astype(self.dtype))
+        return jnp.einsum("BTF,FD->BTD", h, dequantize(w_linear, self.dtype))
 
 
 class Block(nn.Module):
@@ -337,12 +341,12 @@ class MixtureOfTransformers(nn.Module):
 
     def embed(self, tokens: Array) -> Array:
         """Token ids [B, T] -> embeddings scaled by sqrt(width) (Gemma), in the compute dtype."""
-        emb = jnp.take(self.input_embedding, tokens, axis=0).astype(jnp.float32)
+        emb = take_rows(self.input_embedding, tokens)
         return (emb * self.configs[0].width ** 0.5).astype(self.dtype)  # scale in fp32, as openpi
 
     def logits(self, x: Array) -> Array:
         """Tied-embedding logits in fp32: [B, T, width] -> [B, T, vocab]."""
-        return jnp.einsum("BTD,VD->BTV", x.astype(jnp.float32), self.input_embedding.astype(jnp.float32))
+        return jnp.einsum("BTD,VD->BTV", x.astype(jnp.float32), dequantize(self.input_embedding, jnp.float32))
 
     def __call__(self, xs, positions, mask, cache=None, write_index=None):
         xs = list(xs)

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from sketcher_jax import flow, losses
 from sketcher_jax.models.common import Array
 from sketcher_jax.models.config import ModelConfig
+from sketcher_jax.models.quantize import take_rows
 from sketcher_jax.models.sketcher import ActionSketcher, prefix_lm_mask
 
 
@@ -176,7 +177,7 @@ class SketcherModel:
     def _gate_logits(self, embedding: Array, hidden: Array) -> Array:
         """Logits over (<BOR>, <BOA>) only: f32[B, 2]."""
         ids = jnp.array([self.config.bor_id, self.config.boa_id])
-        return jnp.einsum("BD,GD->BG", hidden.astype(jnp.float32), embedding[ids].astype(jnp.float32))
+        return jnp.einsum("BD,GD->BG", hidden.astype(jnp.float32), take_rows(embedding, ids))
 
     def _gate_choice(self, gate_logits: Array) -> Array:
         ids = jnp.array([self.config.bor_id, self.config.boa_id])

@@ -58,6 +58,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument(
         "--max-reasoning-tokens", type=int, help="reasoning decode budget (default: the text length)"
     )
+    p.add_argument(
+        "--quantize", choices=("int8",), help="int8 weight-only Gemma trunk (half the weight read per token)"
+    )
     p.add_argument("--temperature", type=float, default=0.0, help="reasoning decode temperature")
     p.add_argument("--max-frame-mb", type=float, default=16.0, help="larger requests get an error reply")
     p.add_argument("--seed", type=int, default=0)
@@ -118,7 +121,9 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        policy = Policy.load(args.policy, max_reasoning_tokens=args.max_reasoning_tokens)
+        policy = Policy.load(
+            args.policy, max_reasoning_tokens=args.max_reasoning_tokens, quantize=args.quantize
+        )
     except (PolicyError, FileNotFoundError, ValueError) as e:
         print(f"error: cannot load the policy at {args.policy}: {e}", file=sys.stderr)
         return 2

@@ -278,3 +278,29 @@ def test_grounding_scores(setup):
     assert bad["grounding"]["unparsed"] == counts["grounding"] and bad["grounding"]["box_iou"] == 0.0
     assert bad["pointing"]["point_error_px"] is None
     assert "unparsed" in format_grounding(bad)
+
+
+def test_agreement_of_a_policy_with_itself_and_with_its_int8_weights(setup):
+    """`agreement_report`: a policy agrees with itself exactly; under int8 weights the same export's
+    chunks move by less than they differ between samples, and the shares are shares."""
+    from sketcher_jax.agent import agreement_report
+
+    policy, data, _ = setup
+    same = agreement_report(policy, copy.copy(policy), data, num_samples=BATCH, batch_size=BATCH)
+    assert same["reasoning"]["n"] == same["action"]["n"] == BATCH
+    assert same["reasoning"]["identical"] == same["reasoning"]["gate_agreement"] == 1.0
+    assert same["reasoning"]["token_agreement"] == 1.0 and same["action"]["chunk_mae"] == 0.0
+    q8 = Policy(
+        policy.model,
+        policy.params,
+        policy.tokenizer,
+        max_len=stage3.get_config("tiny").data.max_len,
+        norm_stats=policy.norm_stats,
+        io=policy.io,
+        quantize="int8",
+    )
+    got = agreement_report(policy, q8, data, num_samples=BATCH, batch_size=BATCH)
+    r, a = got["reasoning"], got["action"]
+    assert all(0.0 <= r[k] <= 1.0 for k in ("gate_agreement", "identical", "token_agreement"))
+    assert 0.0 < a["chunk_mae"] < a["chunk_spread"], a
+    assert json.loads(json.dumps(got)) == got

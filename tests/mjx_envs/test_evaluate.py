@@ -55,6 +55,29 @@ def test_cli_reference_box_flag(monkeypatch):
     assert seen == [False, True]
 
 
+def test_cli_quantize_flag_reaches_the_policy(monkeypatch, tmp_path, capsys):
+    """`--quantize int8` loads the policy with int8 trunk weights; other values are refused by name."""
+    from sketcher_jax.agent import Policy
+
+    seen = []
+
+    class Loaded(Exception):
+        pass
+
+    def fake_load(path, **kwargs):
+        seen.append(kwargs.get("quantize"))
+        raise Loaded
+
+    monkeypatch.setattr(Policy, "load", fake_load)
+    for extra in ([], ["--quantize", "int8"]):
+        with pytest.raises(Loaded):
+            evaluate.main(["--task", "place_a2b_left", "--policy", str(tmp_path), "--no-progress", *extra])
+    assert seen == [None, "int8"]
+    with pytest.raises(SystemExit) as e:
+        evaluate.main(["--task", "place_a2b_left", "--policy", str(tmp_path), "--quantize", "int4"])
+    assert e.value.code == 2 and "invalid choice: 'int4'" in capsys.readouterr().err
+
+
 # -- failure attribution on hand-made records ------------------------------------------------------------
 
 
