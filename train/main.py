@@ -167,6 +167,25 @@ def make_state(
     )
 
 
+def prepare(cfg: ml_collections.ConfigDict, model: SketcherModel, tokenizer, mesh: jax.sharding.Mesh):
+    """(input, updates, (optimizer, schedules), fresh state). Where the schedule does not depend on the
+    dataset's size (no `num_epochs`), the state (param init and Adam moments: compiled programs) is built
+    in a second thread while the input is prepared: on a first run that is the MJX generation of the
+    built-in dataset, which compiles on one core."""
+    data_parallel = mesh.shape["data"] * mesh.shape["fsdp"]
+    if cfg.num_epochs > 0:
+        data = make_input(cfg, model.config, tokenizer, data_parallel=data_parallel)
+        steps = max(1, cfg.num_epochs * data.epoch_size // cfg.batch_size)
+        opt = make_optimizer(cfg, total_steps=steps)
+        return data, steps, opt, make_state(cfg, model, opt[0], mesh)
+    steps = cfg.num_train_steps
+    opt = make_optimizer(cfg, total_steps=steps)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="init") as pool:
+        state = pool.submit(make_state, cfg, model, opt[0], mesh)
+        data = make_input(cfg, model.config, tokenizer, data_parallel=data_parallel)
+        return data, steps, opt, state.result()
+
+
 def make_update(
     cfg: ml_collections.ConfigDict,
     model: SketcherModel,
@@ -332,13 +351,8 @@ def train(cfg: ml_collections.ConfigDict, workdir: str | Path, stop: threading.E
     validate(cfg, mesh)
     tokenizer, model = make_model(cfg)
     mcfg = model.config
-    data = make_input(cfg, mcfg, tokenizer, data_parallel=mesh.shape["data"] * mesh.shape["fsdp"])
+    data, steps, (tx, schedules), state = prepare(cfg, model, tokenizer, mesh)
     data_iter = iter(data.dataset)
-    steps = cfg.num_train_steps
-    if cfg.num_epochs > 0:
-        steps = max(1, cfg.num_epochs * data.epoch_size // cfg.batch_size)
-    tx, schedules = make_optimizer(cfg, total_steps=steps)
-    state = make_state(cfg, model, tx, mesh)
     ckpt = Checkpointer(workdir, every=cfg.checkpoint_every, keep=cfg.keep_checkpoints)
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
     restored = ckpt.restore_latest(abstract, data_iter)

@@ -283,9 +283,8 @@ class Policy:
         batch["image_mask"] = np.stack([~none, none, none], 1)  # stage 1: slot 0 only
         cache, logits, gate, _ = self.decide(self.params, batch, none)
         active = np.asarray(active, bool) & (np.asarray(gate) == self.model.config.bor_id)
-        tokens, lengths = self.reason(
-            self.params, cache, logits, jax.random.key(0), active, np.zeros(B, np.float32)
-        )
+        keys = jax.random.split(jax.random.key(0), B)  # one per row, as the agent's: no extra compile
+        tokens, lengths = self.reason(self.params, cache, logits, keys, active, np.zeros(B, np.float32))
         tokens, lengths = np.asarray(tokens), np.asarray(lengths)
         decode = lambda i: self.tokenizer.decode(tokens[i, : max(lengths[i] - 1, 0)].tolist())  # noqa: E731
         return [decode(i) if active[i] else None for i in range(B)]
