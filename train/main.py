@@ -168,14 +168,18 @@ def make_state(
 
 
 def prepare(cfg: ml_collections.ConfigDict, model: SketcherModel, tokenizer, mesh: jax.sharding.Mesh):
-    """(input, updates, (optimizer, schedules), fresh state). Where the schedule does not depend on the
-    dataset's size (no `num_epochs`), the state (param init and Adam moments: compiled programs) is built
-    in a second thread while the input is prepared: on a first run that is the MJX generation of the
-    built-in dataset, which compiles on one core."""
+    """(input, updates, (optimizer, schedules), fresh state). On the built-in dataset with a fresh init
+    (the quickstart), the state (param init and Adam moments: compiled programs, nothing imported or
+    read) is built in a second thread while the input is prepared, which on a first run is the MJX
+    generation, compiling on one core. Otherwise one after the other: loading `init_from` beside the
+    input's imports once failed in a lazily imported module (TypeError: 'LazyModule' object is not
+    callable), and a given `data.path` is quick to prepare."""
     data_parallel = mesh.shape["data"] * mesh.shape["fsdp"]
-    if cfg.num_epochs > 0:
+    if cfg.num_epochs > 0 or cfg.init_from or cfg.data.path:
         data = make_input(cfg, model.config, tokenizer, data_parallel=data_parallel)
-        steps = max(1, cfg.num_epochs * data.epoch_size // cfg.batch_size)
+        steps = cfg.num_train_steps
+        if cfg.num_epochs > 0:
+            steps = max(1, cfg.num_epochs * data.epoch_size // cfg.batch_size)
         opt = make_optimizer(cfg, total_steps=steps)
         return data, steps, opt, make_state(cfg, model, opt[0], mesh)
     steps = cfg.num_train_steps
