@@ -643,7 +643,7 @@ def main(argv=None) -> int:
         "--quantize",
         choices=("int8",),
         default=None,
-        help="int8 weight-only Gemma trunk (models.quantize): half the weight read per decoded token",
+        help="int8 weight-only Gemma trunk (models.quantize): half the bytes of bf16 weights",
     )
     p.add_argument(
         "--diagnostics",

@@ -1,11 +1,12 @@
 """Int8 weight-only quantisation of the Gemma matrices for inference (issue 15).
 
-Decoding at batch 1 reads every weight once per token, so its time is the weight read: about 5 GB of
-bf16 per token for pi0. Storing the trunk's matrices as int8 with one fp32 scale per output channel
-halves that read. `quantize_params(params)` turns every trunk matrix (attention, MLP, the tied
-embedding; every stream, so the action expert too) into an `Int8Weight`; the Gemma modules call
-`dequantize(w, dtype)` where they used `w.astype(dtype)`, so one model definition serves both layouts
-and XLA can fuse the int8 -> compute-dtype conversion into the matmul that reads it. The vision tower
+Decoding at batch 1 reads every weight once per token, so most of its time is the weight read: about
+5 GB of bf16 per token for pi0, 1.72 of its 2.66 ms on an H100. Storing the trunk's matrices as int8 with
+one fp32 scale per output channel halves the bytes to read. `quantize_params(params)` turns every trunk
+matrix (attention, MLP, the tied embedding; every stream, so the action expert too) into an `Int8Weight`;
+the Gemma modules call `dequantize(w, dtype)` where they used `w.astype(dtype)`, so one model definition
+serves both layouts, and XLA may fuse the int8 -> compute-dtype conversion into the matmul that reads it
+(whether it does on a GPU is what `benchmarks/agent_bench.py --quantize int8` shows). The vision tower
 and the small action heads stay as they are (they run once per decision, not once per token).
 
 Scales are symmetric absmax over each matrix's contracted axes (kept as size-1 axes), so the scale

@@ -59,7 +59,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--max-reasoning-tokens", type=int, help="reasoning decode budget (default: the text length)"
     )
     p.add_argument(
-        "--quantize", choices=("int8",), help="int8 weight-only Gemma trunk (half the weight read per token)"
+        "--quantize", choices=("int8",), help="int8 weight-only Gemma trunk (models.quantize; off by default)"
     )
     p.add_argument("--temperature", type=float, default=0.0, help="reasoning decode temperature")
     p.add_argument("--max-frame-mb", type=float, default=16.0, help="larger requests get an error reply")
