@@ -101,8 +101,3 @@ def quantize_params(params, mode: str | None = "int8"):
     if not any(contracted_axes(p) for p in flat):
         raise ValueError("quantize_params: no Gemma trunk matrices (llm/...) in these params")
     return traverse_util.unflatten_dict(_quantize_flat(flat), sep="/")
-
-
-def weight_bytes(params) -> int:
-    """Bytes of all leaves (int8 values and their scales included)."""
-    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))

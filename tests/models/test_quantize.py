@@ -8,13 +8,18 @@ import pytest
 
 from sketcher_jax.agent import Policy, PolicyError
 from sketcher_jax.checkpoints import flatten
-from sketcher_jax.models.quantize import Int8Weight, dequantize, quantize, quantize_params, weight_bytes
+from sketcher_jax.models.quantize import Int8Weight, dequantize, quantize, quantize_params
 from sketcher_jax.text import Tokenizer
 from tests.models._helpers import PREFIX, prefix_obs
 from tests.models.test_model import _cached_vs_full, _close, _logits
 
 # int8 against fp32 weights, relative to the largest logit: measured 0.6-2.2 % on the CPU for `tiny`
 INT8_FP32_RTOL = 3e-2
+
+
+def weight_bytes(params) -> int:
+    """Bytes of all leaves (int8 values and their scales included)."""
+    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))
 
 
 def test_int8_rounding_is_within_half_a_step_per_channel():
