@@ -6,6 +6,14 @@
 #   source benchmarks/a2b_recipe.sh && bash benchmarks/gpu_a2b.sh                      # A: data .. stage 3
 #   source benchmarks/a2b_recipe.sh && RESUME=1 TRAIN_END=390 END=575 BUDGET=580 bash benchmarks/gpu_a2b.sh  # B
 # Any variable set on the command line after `source` overrides the recipe's (ALTS, ROWS, STEPS, ...).
+# Session 25's ablation table (RESULTS "GPU, 2026-12-22 (session 25)") trained two ablations beside `full`:
+#   A="no_sketch_image=--config.data.sketch_image=False;no_spatial=--config.data.spatial_reasoning=False"
+#   source benchmarks/a2b_recipe.sh && ALTS="$A" bash benchmarks/gpu_a2b.sh
+#   source benchmarks/a2b_recipe.sh && ALTS="$A" RESUME=1 TRAIN_END=470 END=580 BUDGET=585 DIAG=0 \
+#     ROWS="full full_grounded no_sketch_image no_spatial gt_upper" bash benchmarks/gpu_a2b.sh
+#   source benchmarks/a2b_recipe.sh && ALTS="$A" TRAIN_END=10 END=285 BUDGET=290 DIAG_TRAIN=0 \
+#     ROWS="hitl_oracle no_sketch_eval full_int8 no_sketch_image_grounded no_spatial_grounded" bash benchmarks/gpu_a2b.sh
+#   then `python benchmarks/a2b_table.py $OUT/o --out DIR` (table.json / table.md / chart.png).
 export TASKS="place_a2b_left place_a2b_right" VARIANT=small SIZE=112 EPISODES=800 NOISE=0.03
 export PT_STEPS=2500 PT_LR=5e-4 PT_END=300 S1_STEPS=2500 S1_BATCH=64 S1_END=520
 export S1_EXTRA="--config.optimizer.frozen=('vision',)" STEPS=4000 BASELINE=0 EXEC=1

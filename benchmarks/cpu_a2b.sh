@@ -12,7 +12,8 @@
 #   stage 3   reasoning part + action part in every update (data.action_text_len), from the last export;
 #             S3_LLM_LR sets the LLM's rate (after stage 2: 1e-4 keeps its sketches, RESULTS session 13);
 #             S3_EXTRA adds overrides (e.g. "--config.data.replay_share=0.5", the stage-1 replay)
-#   closed loop  EXEC=N executes N actions of every chunk (`--replan-every N`; default the whole chunk)
+#   closed loop  EXEC=N executes N actions of every chunk (`--replan-every N`; default the whole chunk);
+#             ROWS picks the rows (default "own gt"; `grounded` = own sketches with --ground-sketch)
 # Every phase leaves a marker in $W and is skipped when rerun (train.main resumes from its checkpoint),
 # so an interrupted run goes on where it stopped; each phase logs to $W/<phase>.log. Results:
 # $W/report.txt. The defaults are the best CPU pipeline so far (benchmarks/RESULTS.md, sessions 11-12:
@@ -83,15 +84,21 @@ ev() {  # $1 = row, rest = evaluate options; the same 64 held-out layouts (--see
     --seed 1000 --no-progress --out "$W/eval_$1.json" "${RB[@]}" "${EX[@]}" "${@:2}" | tail -n 2
   fin "eval_$1"
 }
-ev own
-ev gt --hitl gt
+declare -A OPT=([own]="" [grounded]="--ground-sketch" [gt]="--hitl gt")
+for row in ${ROWS:-own gt}; do
+  [[ -v OPT[$row] ]] || { echo "cpu_a2b.sh: unknown row '$row' in ROWS (own, grounded, gt)" >&2; exit 2; }
+  ev "$row" ${OPT[$row]}
+done
 if phase report; then
   $PY - "$W" <<'EOF' | tee "$W/report.txt"
 import json, sys
 from sketcher_jax.agent import Policy, format_grounding, format_report, grounding_report, open_loop_report
 w = sys.argv[1]
-for row in ("own", "gt"):
-    m = json.load(open(f"{w}/eval_{row}.json"))
+for row in ("own", "grounded", "gt"):
+    try:
+        m = json.load(open(f"{w}/eval_{row}.json"))
+    except FileNotFoundError:
+        continue
     print(row, {k: m.get(k) for k in ("success_rate", "success_ci95", "num_envs", "failures", "parse_failure_rate")})
 print("stage 1", format_grounding(grounding_report(Policy.load(f"{w}/stage1/export"), f"{w}/heldout", num_samples=48)))
 print(format_report(open_loop_report(Policy.load(f"{w}/stage3/export"), f"{w}/heldout", num_samples=64, seed=0)))

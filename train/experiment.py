@@ -2,7 +2,8 @@
 evaluation per row and task -> `table.json`, `table.md`, `chart.png`.
 
     python -m train.experiment --workdir DIR [--variant small] [--episodes N] [--num-envs 128] \
-        [--rows full,no_sketch_trained,...] [--tasks T ...] [--steps N] [--curriculum] [--time-budget S]
+        [--rows full,no_sketch_trained,...] [--tasks T ...] [--steps N] [--curriculum] [--time-budget S] \
+        [--replan-every N]
 
 Why one command: the table compares rows that differ in exactly one thing (a config override or an
 evaluation option), so they must share the data, the recipe, the step count and the evaluation
@@ -20,16 +21,16 @@ take as long as the longest earlier one of its task), a training run stops at a 
 same command again to go on. The table is rewritten after every command with every finished cell.
 
 Rows (`ROWS`; `--help` lists them) differ from `full` in one thing each: a stage-3 config override, an
-evaluation option on full's export (no_sketch_eval, hitl_oracle, gt_upper: nothing trained), or, with
-`--curriculum`, the stages before stage 3. With `--curriculum` every trained row starts from the shared
-stage 1 -> 2 export (stage 1 and 2 steps are `--stage1-fraction` / `--stage2-fraction` of `--steps`);
-no_stage1 starts from stage 2 alone, no_stage2 from stage 1 alone. `--set KEY=VALUE` changes the stage-3
-recipe of every row.
+evaluation option on full's export (no_sketch_eval, full_grounded, hitl_oracle, gt_upper: nothing
+trained), or, with `--curriculum`, the stages before stage 3. With `--curriculum` every trained row starts
+from the shared stage 1 -> 2 export (stage 1 and 2 steps are `--stage1-fraction` / `--stage2-fraction` of
+`--steps`); no_stage1 starts from stage 2 alone, no_stage2 from stage 1 alone. `--set KEY=VALUE` changes
+the stage-3 recipe of every row.
 
 Evaluation protocol: every row runs the same `--num-envs` episodes per task, from held-out layouts
 (`mjx_envs.evaluate.eval_keys(--eval-seed)`, a key stream disjoint from the training episodes'), to
-each task's episode limit (or `--max-steps`). A failed episode's first cause is attributed as in
-`mjx_envs.evaluate.attribute_failure`.
+each task's episode limit (or `--max-steps`), executing `--replan-every` actions of each chunk (default
+the whole chunk). A failed episode's first cause is attributed as in `mjx_envs.evaluate.attribute_failure`.
 
 DIR holds experiment.json, data/, runs/<run>/{train/ (checkpoints, metrics.jsonl), export/, train.json,
 export.json}, eval/<row>/<task>.json (the full metrics), video/<row>/ (MP4s of the first
@@ -66,6 +67,8 @@ class Row:
       export_of: evaluate this row's export instead of training one (evaluation-only rows).
       ablate: `AgentConfig.ablate` at evaluation.
       hitl: "oracle" (`OracleCorrector`) or "gt" (`GroundTruthSketcher`) at evaluation.
+      ground: `AgentConfig.ground_sketch` at evaluation (the model re-answers stage 1's box and point
+        questions for the sketch it wrote and acts on its answers).
       stages: with --curriculum, the stages trained before stage 3 (in order).
       curriculum_only: the row exists only with --curriculum (it differs from `full` in its stages).
     """
@@ -75,12 +78,18 @@ class Row:
     export_of: str | None = None
     ablate: str | None = None
     hitl: str | None = None
+    ground: bool = False
     stages: tuple[int, ...] = (1, 2)
     curriculum_only: bool = False
 
 
 ROWS = {
     "full": Row("the full model (with --curriculum: stage 1 -> 2 -> 3)"),
+    "full_grounded": Row(
+        "full's export, its sketches self-grounded (stage 1's box / point answers)",
+        export_of="full",
+        ground=True,
+    ),
     "no_sketch_trained": Row(
         "w/o Visual Sketch: trained without the sketch image", (("data.sketch_image", False),)
     ),
@@ -429,7 +438,9 @@ class Experiment:
                 spec["num_envs"],
                 spec["eval_seed"],
                 spec["max_steps"] or env.max_steps,
-                config=AgentConfig(ablate=row.ablate),
+                config=AgentConfig(
+                    ablate=row.ablate, ground_sketch=row.ground, replan_every=spec.get("replan_every")
+                ),
                 hitl=hitl,
                 chunk=min(self.chunk, spec["num_envs"]),
                 progress=False,
@@ -496,8 +507,9 @@ def table(workdir: Path, tasks: list[str]) -> dict:
     return out
 
 
-def table_markdown(tab: dict, spec: dict) -> str:
-    """table.md: success [95 % CI] and subtask completion per row and task, then the failure causes."""
+def table_markdown(tab: dict, spec: dict, missing: str = "pending") -> str:
+    """table.md: success [95 % CI] and subtask completion per row and task (`missing` where a cell has no
+    result), then the failure causes."""
     from mjx_envs.evaluate import BOX_IOU_MIN, CAUSES, POINT_TOLERANCE
 
     tasks = spec["tasks"]
@@ -517,7 +529,7 @@ def table_markdown(tab: dict, spec: dict) -> str:
         for t in tasks:
             c = cells.get(t)
             vals.append(
-                "pending"
+                missing
                 if c is None
                 else f"{100 * c['success_rate']:.1f} % [{100 * c['ci95'][0]:.1f}, {100 * c['ci95'][1]:.1f}] "
                 f"({c['subtask_completion']:.2f})"
@@ -538,7 +550,7 @@ def table_markdown(tab: dict, spec: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def draw_chart(tab: dict, spec: dict, path: Path) -> None:
+def draw_chart(tab: dict, spec: dict, path: Path, missing: str = "pending") -> None:
     """chart.png: one panel per task, a bar per row (success rate) with its 95 % Wilson interval; drawn
     with OpenCV (no plotting library needed)."""
     import cv2
@@ -589,7 +601,7 @@ def draw_chart(tab: dict, spec: dict, path: Path) -> None:
             cv2.putText(img, row, (x0, y + 11), font, 0.42, (0, 0, 0), 1, aa)
             cell = tab.get(row, {}).get(task)
             if cell is None:
-                cv2.putText(img, "pending", (px + 4, y + 11), font, 0.38, (150, 150, 150), 1, aa)
+                cv2.putText(img, missing, (px + 4, y + 11), font, 0.38, (150, 150, 150), 1, aa)
                 continue
             color = palette[list(ROWS).index(row) % len(palette)]
             x1 = px + round(plot_w * cell["success_rate"])
@@ -607,14 +619,15 @@ def draw_chart(tab: dict, spec: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def write_table(workdir: Path, spec: dict) -> dict:
+def write_table(workdir: Path, spec: dict, missing: str = "pending") -> dict:
+    """table.json, table.md and chart.png of the finished evaluations in `workdir`; returns the table."""
     tab = table(workdir, spec["tasks"])
     write_json(workdir / "table.json", tab)
-    md = table_markdown(tab, spec)
+    md = table_markdown(tab, spec, missing)
     tmp = workdir / f".table.md.tmp-{uuid.uuid4().hex[:8]}"
     tmp.write_text(md)
     os.replace(tmp, workdir / "table.md")
-    draw_chart(tab, spec, workdir / "chart.png")
+    draw_chart(tab, spec, workdir / "chart.png", missing)
     return tab
 
 
@@ -645,6 +658,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None, help="stage-3 training steps (default: the config's)")
     p.add_argument("--num-envs", type=int, default=128, help="evaluation episodes per task and row")
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: each task's)")
+    p.add_argument(
+        "--replan-every", type=int, default=None, help="actions executed per chunk (default: the whole chunk)"
+    )
     p.add_argument("--seed", type=int, default=0, help="training seed (data and model)")
     p.add_argument("--eval-seed", type=int, default=0, help="evaluation seed (held-out layouts, every row)")
     p.add_argument("--disturb", type=float, default=0.0, help="training data: disturbance probability")
@@ -677,6 +693,7 @@ def _spec(a, cfg) -> dict:
         "steps": cfg.num_train_steps if a.steps is None else a.steps,
         "num_envs": a.num_envs,
         "max_steps": a.max_steps,
+        "replan_every": a.replan_every,
         "seed": a.seed,
         "eval_seed": a.eval_seed,
         "disturb": a.disturb,
@@ -704,6 +721,8 @@ def _check(a, spec: dict) -> list[str]:
             raise UsageError(f"{name} must be >= {lo}, got {v}")
     if a.max_steps is not None and a.max_steps < 1:
         raise UsageError(f"--max-steps must be >= 1, got {a.max_steps}")
+    if a.replan_every is not None and a.replan_every < 1:
+        raise UsageError(f"--replan-every must be >= 1, got {a.replan_every}")
     if a.chunk is not None and a.chunk < 1 or a.video_envs < 0:
         raise UsageError(f"--chunk must be >= 1 and --video-envs >= 0, got {a.chunk}, {a.video_envs}")
     if not 0.0 <= a.disturb <= 1.0:

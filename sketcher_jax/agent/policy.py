@@ -16,7 +16,8 @@ gets its stacked layer parameters split once, when `params` is set, and the deco
 layer's weights in place instead of slicing them out of the stack at every token (`small` on 2 CPU
 cores: 42 -> 7.7 ms per reasoning token; benchmarks/RESULTS.md, issue 15). Always pass `policy.params`.
 `quantize="int8"` stores the Gemma trunk's matrices as int8 with per-channel scales
-(`models.quantize`): half the bytes of bf16 weights, an option until the GPU shows it reads them as such.
+(`models.quantize`): half the bytes of bf16 weights (pi0 on an H100: 2.00 against 2.66 ms per reasoning
+token at batch 1); an option, since some greedy reasonings of a trained model change under it.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ writes the new keys into the fixed-size buffer at `write_index` and attends to t
 (reasoning decode). The caller supplies the boolean attention mask over the keys.
 
 Weights may be `quantize.Int8Weight`s (int8 weight-only inference, `quantize_params`): every matrix is
-read through `dequantize`, which is a plain cast for float weights.
+read through `quantize.qeinsum`, a plain einsum for float weights.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from sketcher_jax.models.common import Array, logical_param, remat_policy
-from sketcher_jax.models.quantize import dequantize, take_rows
+from sketcher_jax.models.quantize import qeinsum, take_rows
 
 REMAT_POLICIES = ("none", "full", "dots")
 
@@ -156,8 +156,8 @@ class Attention(nn.Module):
                 self.param_dtype,
             )
             x = x.astype(self.dtype)
-            qs.append(jnp.einsum("BTD,NDH->BTNH", x, dequantize(wq, self.dtype)))
-            kv = jnp.einsum("BSD,CKDH->CBSKH", x, dequantize(wkv, self.dtype))
+            qs.append(qeinsum("BTD,NDH->BTNH", x, wq, self.dtype))
+            kv = qeinsum("BSD,CKDH->CBSKH", x, wkv, self.dtype)
             ks.append(kv[0])
             vs.append(kv[1])
         q = apply_rope(jnp.concatenate(qs, axis=1), positions) * jnp.asarray(H**-0.5, self.dtype)
@@ -211,7 +211,7 @@ class Attention(nn.Module):
             )
             seg = out[:, start : start + x.shape[1]]
             start += x.shape[1]
-            outs.append(jnp.einsum("BTNH,NHD->BTD", seg, dequantize(wo, self.dtype)))
+            outs.append(qeinsum("BTNH,NHD->BTD", seg, wo, self.dtype))
         return outs, new_cache
 
     def _attend(self, q, keys, values, mask):
@@ -252,9 +252,9 @@ class FeedForward(nn.Module):
             ("mlp", "embed"),
             self.param_dtype,
         )
-        h = jnp.einsum("BTD,CDF->CBTF", x.astype(self.dtype), dequantize(w_gating, self.dtype))
+        h = qeinsum("BTD,CDF->CBTF", x.astype(self.dtype), w_gating, self.dtype)
         h = jax.nn.gelu(h[0], approximate=True) * h[1]
-        return jnp.einsum("BTF,FD->BTD", h, dequantize(w_linear, self.dtype))
+        return qeinsum("BTF,FD->BTD", h, w_linear, self.dtype)
 
 
 class Block(nn.Module):
@@ -346,7 +346,7 @@ class MixtureOfTransformers(nn.Module):
 
     def logits(self, x: Array) -> Array:
         """Tied-embedding logits in fp32: [B, T, width] -> [B, T, vocab]."""
-        return jnp.einsum("BTD,VD->BTV", x.astype(jnp.float32), dequantize(self.input_embedding, jnp.float32))
+        return qeinsum("BTD,VD->BTV", x.astype(jnp.float32), self.input_embedding, jnp.float32)
 
     def __call__(self, xs, positions, mask, cache=None, write_index=None):
         xs = list(xs)

@@ -4,10 +4,11 @@ Decoding at batch 1 reads every weight once per token, so most of its time is th
 5 GB of bf16 per token for pi0, 1.72 of its 2.66 ms on an H100. Storing the trunk's matrices as int8 with
 one fp32 scale per output channel halves the bytes to read. `quantize_params(params)` turns every trunk
 matrix (attention, MLP, the tied embedding; every stream, so the action expert too) into an `Int8Weight`;
-the Gemma modules call `dequantize(w, dtype)` where they used `w.astype(dtype)`, so one model definition
-serves both layouts, and XLA may fuse the int8 -> compute-dtype conversion into the matmul that reads it
-(whether it does on a GPU is what `benchmarks/agent_bench.py --quantize int8` shows). The vision tower
-and the small action heads stay as they are (they run once per decision, not once per token).
+the Gemma modules multiply by every matrix through `qeinsum(spec, x, w, dtype)`, so one model definition
+serves both layouts. It feeds the matmul the int8 values converted to the compute dtype and rescales its
+output, so that XLA can fuse the conversion into the matmul's weight read (`benchmarks/agent_bench.py
+--quantize int8` shows whether it does). The vision tower and the small action heads stay as they are
+(they run once per decision, not once per token).
 
 Scales are symmetric absmax over each matrix's contracted axes (kept as size-1 axes), so the scale
 broadcasts against the int8 values whatever the leading layer or stream axes are.
@@ -57,11 +58,25 @@ def quantize(w: jax.Array, axes: tuple[int, ...]) -> Int8Weight:
     return Int8Weight(q, scale)
 
 
-def dequantize(w, dtype) -> jax.Array:
-    """`w` in `dtype`: an `Int8Weight` is rescaled (in fp32, then cast), any other array just cast."""
-    if isinstance(w, Int8Weight):
-        return (w.q.astype(jnp.float32) * w.scale).astype(dtype)
-    return w.astype(dtype)
+def qeinsum(spec: str, x: jax.Array, w, dtype) -> jax.Array:
+    """`jnp.einsum(spec, x, w.astype(dtype))` for a float `w`. For an `Int8Weight`, the int8 values enter
+    the matmul converted to `dtype` and the per-channel scale multiplies its fp32 output: a bare convert
+    is what XLA fuses into the GEMM's operand read, while a rescale before the matmul made it write a
+    dequantised copy of every matrix per call (H100, 2026-12-22: 6.29 ms/token against bf16's 2.69).
+    `spec`'s second operand must be `w`, with its scale's contracted axes the ones missing from the output.
+    """
+    if not isinstance(w, Int8Weight):
+        return jnp.einsum(spec, x, w.astype(dtype))
+    inputs, out = spec.replace(" ", "").split("->")
+    w_axes = inputs.split(",")[1]
+    if len(w_axes) != w.scale.ndim or any(n != 1 for a, n in zip(w_axes, w.scale.shape) if a not in out):
+        raise ValueError(f"qeinsum: {spec!r} contracts other axes of w than its scale {w.scale.shape}")
+    y = jnp.einsum(spec, x, w.q.astype(dtype), preferred_element_type=jnp.float32)
+    kept = "".join(a for a in w_axes if a in out)
+    order = "".join(a for a in out if a in kept)
+    scale = jnp.einsum(f"{kept}->{order}", w.scale.reshape([w.scale.shape[w_axes.index(a)] for a in kept]))
+    scale = scale.reshape([scale.shape[order.index(a)] if a in order else 1 for a in out])
+    return (y * scale).astype(jnp.result_type(x.dtype, dtype))
 
 
 def take_rows(w, rows: jax.Array) -> jax.Array:

@@ -8,7 +8,7 @@ import pytest
 
 from sketcher_jax.agent import Policy, PolicyError
 from sketcher_jax.checkpoints import flatten
-from sketcher_jax.models.quantize import Int8Weight, dequantize, quantize, quantize_params
+from sketcher_jax.models.quantize import Int8Weight, qeinsum, quantize, quantize_params
 from sketcher_jax.text import Tokenizer
 from tests.models._helpers import PREFIX, prefix_obs
 from tests.models.test_model import _cached_vs_full, _close, _logits
@@ -28,9 +28,41 @@ def test_int8_rounding_is_within_half_a_step_per_channel():
     qw = quantize(jnp.asarray(w), axes=(-2,))
     assert qw.q.dtype == jnp.int8 and qw.scale.shape == (3, 1, 8) and qw.shape == w.shape
     assert np.all(np.abs(np.asarray(qw.q)) <= 127) and float(qw.scale[1, 0, 2]) == 1.0
-    err = np.abs(np.asarray(dequantize(qw, jnp.float32)) - w)
+    err = np.abs(np.asarray(qw.q, np.float32) * np.asarray(qw.scale) - w)
     assert np.all(err <= np.asarray(qw.scale) / 2 + 1e-7)
-    np.testing.assert_array_equal(np.asarray(dequantize(jnp.asarray(w), jnp.float32)), w)  # float: a cast
+
+
+# The Gemma trunk's products: (spec, x shape, w shape, w's contracted axes), as in models/gemma.py.
+PRODUCTS = [
+    ("BTD,NDH->BTNH", (2, 3, 8), (4, 8, 5), (-2,)),
+    ("BSD,CKDH->CBSKH", (2, 3, 8), (2, 1, 8, 5), (-2,)),
+    ("BTNH,NHD->BTD", (2, 3, 4, 5), (4, 5, 8), (-3, -2)),
+    ("BTD,CDF->CBTF", (2, 3, 8), (2, 8, 6), (-2,)),
+    ("BTF,FD->BTD", (2, 3, 6), (6, 8), (-2,)),
+    ("BTD,VD->BTV", (2, 3, 8), (7, 8), (-1,)),
+]
+
+
+@pytest.mark.parametrize("spec, x_shape, w_shape, axes", PRODUCTS)
+def test_qeinsum_rescales_the_output_as_the_dequantised_matrix_would(spec, x_shape, w_shape, axes):
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=x_shape), jnp.float32)
+    w = jnp.asarray(rng.normal(size=w_shape), jnp.float32)
+    qw = quantize(w, axes)
+    want = jnp.einsum(spec, x, qw.q.astype(jnp.float32) * qw.scale)
+    got = jax.jit(qeinsum, static_argnums=(0, 3))(spec, x, qw, jnp.float32)
+    assert got.shape == want.shape and got.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(
+        np.asarray(qeinsum(spec, x, w, jnp.float32)), np.asarray(jnp.einsum(spec, x, w))
+    )
+    assert qeinsum(spec, x.astype(jnp.bfloat16), qw, jnp.bfloat16).dtype == jnp.bfloat16
+
+
+def test_qeinsum_refuses_a_product_over_other_axes_than_the_scale():
+    qw = quantize(jnp.ones((8, 5)), axes=(-2,))  # scale per column: [1, 5]
+    with pytest.raises(ValueError, match="contracts other axes of w than its scale"):
+        qeinsum("BD,HD->BH", jnp.ones((2, 5)), qw, jnp.float32)
 
 
 @pytest.fixture(scope="module")

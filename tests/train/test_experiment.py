@@ -22,7 +22,17 @@ from train import experiment
 REPO = Path(__file__).resolve().parents[2]
 TASK = "place_a2b_left"
 ARGS = ["--variant", "tiny", "--episodes", "2", "--num-envs", "2", "--tasks", TASK, "--steps", "2"]
-ARGS += ["--max-steps", "3", "--curriculum", "--chunk", "2", "--set", "tensorboard=False"]
+ARGS += [
+    "--max-steps",
+    "3",
+    "--curriculum",
+    "--chunk",
+    "2",
+    "--set",
+    "tensorboard=False",
+    "--replan-every",
+    "2",
+]
 
 
 def run(*args, timeout=1500):
@@ -62,9 +72,11 @@ def test_rows_share_data_seeds_and_exports(finished):
         row: json.loads((workdir / "eval" / row / f"{TASK}.json").read_text()) for row in experiment.ROWS
     }
     assert {m["seed"] for m in metrics.values()} == {0} and {m["max_steps"] for m in metrics.values()} == {3}
-    for row in ("no_sketch_eval", "hitl_oracle", "gt_upper"):
+    for row in ("no_sketch_eval", "full_grounded", "hitl_oracle", "gt_upper"):
         assert metrics[row]["run"] == "full" and not (workdir / "runs" / row).exists()
     assert metrics["no_sketch_eval"]["agent_config"]["ablate"] == "no_sketch"
+    assert [r for r, m in metrics.items() if m["agent_config"]["ground_sketch"]] == ["full_grounded"]
+    assert {m["agent_config"]["replan_every"] for m in metrics.values()} == {2}
     assert metrics["task_level"]["agent_config"]["ablate"] == "task_level"
     assert (
         metrics["hitl_oracle"]["hitl"] == "OracleCorrector"
@@ -100,8 +112,8 @@ def test_second_command_skips_every_phase(finished):
     proc = run("--workdir", str(workdir), *ARGS, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (
-        "start " not in proc.stdout and proc.stdout.count("skip ") == 1 + 3 * 2 + 10 * 2 + 13
-    )  # data, 13 runs, 13 evaluations
+        "start " not in proc.stdout and proc.stdout.count("skip ") == 1 + 3 * 2 + 10 * 2 + 14
+    )  # data, 13 runs (stage 1, stage 2, 11 of stage 3, each trained and exported), 14 evaluations
     assert (workdir / "runs" / "full" / "train.json").stat().st_mtime_ns == stamp
 
 
@@ -117,7 +129,7 @@ def test_budget_too_small_to_start(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--rows", "full,nope"], "unknown rows ['nope']; rows: full, no_sketch_trained"),
+        (["--rows", "full,nope"], "unknown rows ['nope']; rows: full, full_grounded, no_sketch_trained"),
         (["--rows", "no_stage1"], "add --curriculum"),
         (["--variant", "huge"], "unknown variant 'huge'"),
         (["--tasks", "juggle"], "unknown tasks ['juggle']"),
@@ -125,6 +137,7 @@ def test_budget_too_small_to_start(tmp_path):
         (["--set", "batch_size='x'"], "config key 'batch_size'"),
         (["--set", "data.tasks=['a']"], "use --variant / --tasks"),
         (["--steps", "0"], "--steps must be >= 1"),
+        (["--replan-every", "0"], "--replan-every must be >= 1, got 0"),
     ],
 )
 def test_usage_errors(tmp_path, capsys, args, message):
