@@ -24,7 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from train import experiment  # noqa: E402
 
-RENAMED = {"no_sketch_image": "no_sketch_trained"}  # gpu_a2b.sh's row name -> the experiment's
+RENAMED = {
+    "no_sketch_image": "no_sketch_trained",
+    "hitl_target": "hitl_oracle_target",
+}  # gpu_a2b.sh's row name -> the experiment's
 
 
 def collect(src: Path, out: Path) -> tuple[dict, set[int], list[str]]:

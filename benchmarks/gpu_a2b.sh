@@ -26,7 +26,9 @@
 # finished). EXEC=N executes N actions of every chunk in every row (`--replan-every N`; the full_replan row
 # keeps REPLAN); SEED picks the held-out layouts (default 1000). Rows `full_grounded` / `<alt>_grounded`
 # evaluate with `--ground-sketch` (the model re-answers stage 1's box and point questions for its sketch).
-# DIAG=0 skips the open-loop and grounding reports (closed loop only).
+# DIAG=0 skips the open-loop and grounding reports (closed loop only). Row `hitl_target` is the oracle
+# human correcting every sketch the failure attribution calls off target (`--hitl oracle_target`), where
+# `hitl_oracle` corrects only a wrong box.
 # Rows `full_int8` / `<alt>_int8` evaluate with int8 weight-only trunk matrices (`--quantize int8`) and
 # report, open loop on the held-out episodes, how far int8 is from the export's own weights (agreement).
 # The session-23 recipe (place_a2b, 25 % with its own sketches) is benchmarks/a2b_recipe.sh.
@@ -165,6 +167,7 @@ for t in "${TASKS[@]}"; do  # every row on the first task, the main comparison o
   on full_replan && ev full_replan$REPLAN full $t --replan-every $REPLAN &
   on no_sketch_eval && ev no_sketch_eval full $t --ablate no_sketch &
   on hitl_oracle && ev hitl_oracle full $t --hitl oracle &
+  on hitl_target && ev hitl_target full $t --hitl oracle_target &
 done
 if (( ${DIAG:-1} )); then  # DIAG=0: closed loop only (the open-loop and grounding reports take GPU time too)
   diagnose full heldout_${TASKS[0]} &

@@ -2,8 +2,8 @@
 
     python -m mjx_envs.evaluate --task stack_blocks --policy expert --num-envs 64 --seed 0 --out metrics.json
     python -m mjx_envs.evaluate --task stack_blocks --policy runs/x/export --num-envs 32 --out metrics.json \
-        [--hitl oracle|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N] [--reference-box]
-        [--ground-sketch] [--quantize int8]
+        [--hitl oracle|oracle_target|gt] [--ablate no_sketch|task_level] [--video DIR] [--replan-every N]
+        [--reference-box] [--ground-sketch] [--quantize int8]
 
 N envs run in chunks of `--chunk` under jit + vmap (Python loop over control steps, progress bar).
 With a checkpoint, `sketcher_jax.agent.SketchAgent` drives them (See-Think-Sketch-Act: batched gate,
@@ -626,9 +626,11 @@ def main(argv=None) -> int:
     p.add_argument("--video-envs", type=int, default=4)
     p.add_argument(
         "--hitl",
-        choices=("oracle", "gt"),
+        choices=("oracle", "oracle_target", "gt"),
         default=None,
-        help="oracle: simulated human sketch correction; gt: sketch and subtask from the ground truth",
+        help="oracle: simulated human corrects a sketch whose target box is off (IoU < --hitl-tau); "
+        "oracle_target: also one whose point, star or arrow is (the failure attribution's test); "
+        "gt: sketch and subtask from the ground truth",
     )
     p.add_argument("--hitl-tau", type=float, default=0.5, help="oracle: correct when target-box IoU < tau")
     p.add_argument("--ablate", choices=ABLATIONS, default=None)
@@ -682,12 +684,14 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         if a.diagnostics and not (Path(a.diagnostics) / "dataset_info.json").is_file():
             p.error(f"--diagnostics must be a dataset directory; {a.diagnostics!r} has no dataset_info.json")
         policy = Policy.load(a.policy, quantize=a.quantize)
+        S = policy.image_size
         hitl = None
         if a.hitl == "oracle":
             hitl = OracleCorrector(a.hitl_tau)
+        elif a.hitl == "oracle_target":
+            hitl = OracleCorrector(on_target=lambda sketch, gt: bool(sketch_on_target(sketch, gt, S)))
         elif a.hitl == "gt":
             hitl = GroundTruthSketcher()
-        S = policy.image_size
         env = mjx_envs.make(
             a.task, image_width=S, image_height=S, disturb_prob=a.disturb, reference_box=a.reference_box
         )
@@ -709,6 +713,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         )
         metrics["policy"] = str(Path(a.policy).absolute())
         metrics["quantize"] = a.quantize
+        metrics["hitl_mode"] = a.hitl  # "oracle" and "oracle_target" are both an OracleCorrector
         if a.diagnostics:
             from sketcher_jax.agent import open_loop_report
 

@@ -21,11 +21,11 @@ take as long as the longest earlier one of its task), a training run stops at a 
 same command again to go on. The table is rewritten after every command with every finished cell.
 
 Rows (`ROWS`; `--help` lists them) differ from `full` in one thing each: a stage-3 config override, an
-evaluation option on full's export (no_sketch_eval, full_grounded, hitl_oracle, gt_upper: nothing
-trained), or, with `--curriculum`, the stages before stage 3. With `--curriculum` every trained row starts
-from the shared stage 1 -> 2 export (stage 1 and 2 steps are `--stage1-fraction` / `--stage2-fraction` of
-`--steps`); no_stage1 starts from stage 2 alone, no_stage2 from stage 1 alone. `--set KEY=VALUE` changes
-the stage-3 recipe of every row.
+evaluation option on full's export (no_sketch_eval, full_grounded, hitl_oracle, hitl_oracle_target,
+gt_upper: nothing trained), or, with `--curriculum`, the stages before stage 3. With `--curriculum` every
+trained row starts from the shared stage 1 -> 2 export (stage 1 and 2 steps are `--stage1-fraction` /
+`--stage2-fraction` of `--steps`); no_stage1 starts from stage 2 alone, no_stage2 from stage 1 alone.
+`--set KEY=VALUE` changes the stage-3 recipe of every row.
 
 Evaluation protocol: every row runs the same `--num-envs` episodes per task, from held-out layouts
 (`mjx_envs.evaluate.eval_keys(--eval-seed)`, a key stream disjoint from the training episodes'), to
@@ -66,7 +66,8 @@ class Row:
       overrides: (dotted config key, value) pairs applied to the row's stage-3 config.
       export_of: evaluate this row's export instead of training one (evaluation-only rows).
       ablate: `AgentConfig.ablate` at evaluation.
-      hitl: "oracle" (`OracleCorrector`) or "gt" (`GroundTruthSketcher`) at evaluation.
+      hitl: "oracle" (`OracleCorrector`: the box rule), "oracle_target" (it corrects every sketch the
+        failure attribution calls off target) or "gt" (`GroundTruthSketcher`) at evaluation.
       ground: `AgentConfig.ground_sketch` at evaluation (the model re-answers stage 1's box and point
         questions for the sketch it wrote and acts on its answers).
       stages: with --curriculum, the stages trained before stage 3 (in order).
@@ -106,6 +107,11 @@ ROWS = {
     "no_keypoint": Row("w/o keypoint", (("data.sketch_primitives", ("box", "arrow")),)),
     "no_arrow": Row("w/o arrow", (("data.sketch_primitives", ("box", "keypoint")),)),
     "hitl_oracle": Row("full's export + oracle human in the loop", export_of="full", hitl="oracle"),
+    "hitl_oracle_target": Row(
+        "full's export + oracle human correcting every off-target sketch (box, points, arrow)",
+        export_of="full",
+        hitl="oracle_target",
+    ),
     "gt_upper": Row("full's export, sketch and subtask from the ground truth", export_of="full", hitl="gt"),
     "pi0_baseline": Row(
         "pi0-style: no reasoning, no sketch (same data and steps)", (("data.reasoning", False),)
@@ -424,14 +430,21 @@ class Experiment:
 
     def _evaluator(self, name: str, task: str) -> Callable[[], bool]:
         def go() -> bool:
-            from mjx_envs.evaluate import GroundTruthSketcher, evaluate_agent
+            from mjx_envs.evaluate import GroundTruthSketcher, evaluate_agent, sketch_on_target
             from sketcher_jax.agent import AgentConfig, OracleCorrector
 
             t0 = time.monotonic()
             row, spec, run = ROWS[name], self.spec, self.runs[name]
             policy = self.policy(run)
             env = self.env(task, policy.image_size)
-            hitl = {"oracle": OracleCorrector, "gt": GroundTruthSketcher, None: lambda: None}[row.hitl]()
+            hitl = {
+                "oracle": OracleCorrector,
+                "oracle_target": lambda: OracleCorrector(
+                    on_target=lambda sketch, gt: bool(sketch_on_target(sketch, gt, policy.image_size))
+                ),
+                "gt": GroundTruthSketcher,
+                None: lambda: None,
+            }[row.hitl]()
             m = evaluate_agent(
                 env,
                 policy,

@@ -373,6 +373,10 @@ def test_oracle_corrector():
         oracle(3, {}, near)
     with pytest.raises(ValueError, match="tau"):
         OracleCorrector(tau=0.0)
+    judge = OracleCorrector(on_target=lambda sketch, gt: sketch.points == gt.points)  # replaces the box rule
+    moved = Sketch(boxes=GOOD.boxes, points=((25, 25),))
+    assert judge(0, {"gt_sketch": GOOD}, moved) == GOOD and oracle(0, {"gt_sketch": GOOD}, moved) == moved
+    assert judge(0, {"gt_sketch": GOOD}, OTHER) == GOOD and judge(0, {"gt_sketch": GOOD}, GOOD) == GOOD
 
 
 def test_bad_config_and_inputs(policy):

@@ -2,7 +2,9 @@
 failure attribution on hand-made step records, and attribution in the closed loop with a scripted
 agent. The checkpoint path is covered by tests/agent/test_end_to_end.py."""
 
+import dataclasses
 import json
+import types
 
 import cv2
 import jax
@@ -76,6 +78,34 @@ def test_cli_quantize_flag_reaches_the_policy(monkeypatch, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         evaluate.main(["--task", "place_a2b_left", "--policy", str(tmp_path), "--quantize", "int4"])
     assert e.value.code == 2 and "invalid choice: 'int4'" in capsys.readouterr().err
+
+
+def test_cli_oracle_target_corrects_what_the_attribution_calls_off_target(monkeypatch, tmp_path):
+    """`--hitl oracle_target`: the simulated human also replaces a sketch whose box is right but whose goal
+    star is off by more than the attribution's tolerance (0.08 x 64 px), which `--hitl oracle` keeps."""
+    from sketcher_jax.agent import OracleCorrector, Policy
+
+    got = {}
+
+    class Built(Exception):
+        pass
+
+    def fake_evaluate(env, policy, *args, hitl=None, **kwargs):
+        got["hitl"] = hitl
+        raise Built
+
+    monkeypatch.setattr(Policy, "load", lambda path, **kwargs: types.SimpleNamespace(image_size=64))
+    monkeypatch.setattr(evaluate, "evaluate_agent", fake_evaluate)
+    with pytest.raises(Built):
+        evaluate.main(["--task", "place_a2b_left", "--policy", str(tmp_path), "--hitl", "oracle_target"])
+    oracle, gt = got["hitl"], Sketch(boxes=((10, 10, 30, 30),), points=((20, 20),), star_points=((40, 40),))
+    star_off = dataclasses.replace(gt, star_points=((40, 50),))  # 10 px from the goal
+    star_near = dataclasses.replace(gt, star_points=((42, 41),))  # 2.2 px
+    assert isinstance(oracle, OracleCorrector)
+    assert (
+        oracle(0, {"gt_sketch": gt}, star_off) == gt and oracle(0, {"gt_sketch": gt}, star_near) == star_near
+    )
+    assert OracleCorrector()(0, {"gt_sketch": gt}, star_off) == star_off  # the box rule alone keeps it
 
 
 # -- failure attribution on hand-made records ------------------------------------------------------------

@@ -72,7 +72,7 @@ def test_rows_share_data_seeds_and_exports(finished):
         row: json.loads((workdir / "eval" / row / f"{TASK}.json").read_text()) for row in experiment.ROWS
     }
     assert {m["seed"] for m in metrics.values()} == {0} and {m["max_steps"] for m in metrics.values()} == {3}
-    for row in ("no_sketch_eval", "full_grounded", "hitl_oracle", "gt_upper"):
+    for row in ("no_sketch_eval", "full_grounded", "hitl_oracle", "hitl_oracle_target", "gt_upper"):
         assert metrics[row]["run"] == "full" and not (workdir / "runs" / row).exists()
     assert metrics["no_sketch_eval"]["agent_config"]["ablate"] == "no_sketch"
     assert [r for r, m in metrics.items() if m["agent_config"]["ground_sketch"]] == ["full_grounded"]
@@ -112,8 +112,8 @@ def test_second_command_skips_every_phase(finished):
     proc = run("--workdir", str(workdir), *ARGS, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (
-        "start " not in proc.stdout and proc.stdout.count("skip ") == 1 + 3 * 2 + 10 * 2 + 14
-    )  # data, 13 runs (stage 1, stage 2, 11 of stage 3, each trained and exported), 14 evaluations
+        "start " not in proc.stdout and proc.stdout.count("skip ") == 1 + 3 * 2 + 10 * 2 + 15
+    )  # data, 13 runs (stage 1, stage 2, 11 of stage 3, each trained and exported), 15 evaluations
     assert (workdir / "runs" / "full" / "train.json").stat().st_mtime_ns == stamp
 
 
