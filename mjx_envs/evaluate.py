@@ -442,6 +442,26 @@ class GroundTruthSketcher:
         return observation["gt_sketch"], observation["gt_subtask"]
 
 
+HITL_MODES = ("oracle", "oracle_target", "gt")
+
+
+def make_hitl(mode: str | None, width: int, tau: float = 0.5):
+    """The `on_sketch` callback of a HITL mode (None: none): "oracle" corrects a sketch whose target box
+    has IoU < `tau`, "oracle_target" one that `sketch_on_target` (at `width` px) calls off target, "gt"
+    takes sketch and subtask from the ground truth."""
+    from sketcher_jax.agent import OracleCorrector
+
+    if mode is None:
+        return None
+    if mode == "oracle":
+        return OracleCorrector(tau)
+    if mode == "oracle_target":
+        return OracleCorrector(on_target=lambda sketch, gt: bool(sketch_on_target(sketch, gt, width)))
+    if mode == "gt":
+        return GroundTruthSketcher()
+    raise ValueError(f"hitl must be one of {HITL_MODES} or None, got {mode!r}")
+
+
 # -- the Action-Sketcher agent ----------------------------------------------------------------------------
 
 
@@ -626,7 +646,7 @@ def main(argv=None) -> int:
     p.add_argument("--video-envs", type=int, default=4)
     p.add_argument(
         "--hitl",
-        choices=("oracle", "oracle_target", "gt"),
+        choices=HITL_MODES,
         default=None,
         help="oracle: simulated human corrects a sketch whose target box is off (IoU < --hitl-tau); "
         "oracle_target: also one whose point, star or arrow is (the failure attribution's test); "
@@ -677,7 +697,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             env, a.num_envs, a.seed, steps, not a.no_progress, a.chunk, video=a.video, video_envs=a.video_envs
         )
     else:
-        from sketcher_jax.agent import AgentConfig, OracleCorrector, Policy
+        from sketcher_jax.agent import AgentConfig, Policy
 
         if not Path(a.policy).is_dir():
             p.error(f"--policy must be 'expert' or an export directory; {a.policy!r} is neither")
@@ -685,13 +705,7 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             p.error(f"--diagnostics must be a dataset directory; {a.diagnostics!r} has no dataset_info.json")
         policy = Policy.load(a.policy, quantize=a.quantize)
         S = policy.image_size
-        hitl = None
-        if a.hitl == "oracle":
-            hitl = OracleCorrector(a.hitl_tau)
-        elif a.hitl == "oracle_target":
-            hitl = OracleCorrector(on_target=lambda sketch, gt: bool(sketch_on_target(sketch, gt, S)))
-        elif a.hitl == "gt":
-            hitl = GroundTruthSketcher()
+        hitl = make_hitl(a.hitl, S, a.hitl_tau)
         env = mjx_envs.make(
             a.task, image_width=S, image_height=S, disturb_prob=a.disturb, reference_box=a.reference_box
         )

@@ -430,21 +430,14 @@ class Experiment:
 
     def _evaluator(self, name: str, task: str) -> Callable[[], bool]:
         def go() -> bool:
-            from mjx_envs.evaluate import GroundTruthSketcher, evaluate_agent, sketch_on_target
-            from sketcher_jax.agent import AgentConfig, OracleCorrector
+            from mjx_envs.evaluate import evaluate_agent, make_hitl
+            from sketcher_jax.agent import AgentConfig
 
             t0 = time.monotonic()
             row, spec, run = ROWS[name], self.spec, self.runs[name]
             policy = self.policy(run)
             env = self.env(task, policy.image_size)
-            hitl = {
-                "oracle": OracleCorrector,
-                "oracle_target": lambda: OracleCorrector(
-                    on_target=lambda sketch, gt: bool(sketch_on_target(sketch, gt, policy.image_size))
-                ),
-                "gt": GroundTruthSketcher,
-                None: lambda: None,
-            }[row.hitl]()
+            hitl = make_hitl(row.hitl, policy.image_size)
             m = evaluate_agent(
                 env,
                 policy,
@@ -460,7 +453,7 @@ class Experiment:
                 video=self.dir / "video" / name if self.video_envs else None,
                 video_envs=self.video_envs,
             )
-            m.update(row=name, run=run.name, phase_s=time.monotonic() - t0)
+            m.update(row=name, run=run.name, hitl_mode=row.hitl, phase_s=time.monotonic() - t0)
             write_json(self.eval_path(name, task), m)
             lo, hi = m["success_ci95"]
             say(

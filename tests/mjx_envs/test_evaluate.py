@@ -106,6 +106,8 @@ def test_cli_oracle_target_corrects_what_the_attribution_calls_off_target(monkey
         oracle(0, {"gt_sketch": gt}, star_off) == gt and oracle(0, {"gt_sketch": gt}, star_near) == star_near
     )
     assert OracleCorrector()(0, {"gt_sketch": gt}, star_off) == star_off  # the box rule alone keeps it
+    with pytest.raises(ValueError, match="hitl must be one of"):
+        evaluate.make_hitl("human", 64)
 
 
 # -- failure attribution on hand-made records ------------------------------------------------------------

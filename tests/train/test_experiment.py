@@ -79,7 +79,8 @@ def test_rows_share_data_seeds_and_exports(finished):
     assert {m["agent_config"]["replan_every"] for m in metrics.values()} == {2}
     assert metrics["task_level"]["agent_config"]["ablate"] == "task_level"
     assert (
-        metrics["hitl_oracle"]["hitl"] == "OracleCorrector"
+        metrics["hitl_oracle_target"]["hitl_mode"] == "oracle_target"
+        and metrics["hitl_oracle"]["hitl"] == "OracleCorrector"
         and metrics["gt_upper"]["hitl"] == "GroundTruthSketcher"
     )
     # The curriculum: full starts from stage 1 -> 2, no_stage1 from stage 2 alone, no_stage2 from stage 1.
