@@ -14,14 +14,15 @@
 # tower too). ALTS="name=overrides;name2=overrides2" trains more stage-3 runs beside `full`, each from the
 # same export with S3_EXTRA + its overrides (controlled comparisons and the trained ablations, e.g.
 # "ki=--config.model.knowledge_insulation=True;no_spatial=--config.data.spatial_reasoning=False"); ROWS
-# names `name` (its own sketches) and `name_gt` (ground-truth sketches) to evaluate it. NOISE=M injects demonstration
-# noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART; held-out
-# episodes stay clean). REF_BOX=1 gives the sketches the reference block's box (`--reference-box`, for
-# generation and the closed loop). RESUME=1 (a second call on the same warm machine) resumes both stage-3
-# runs from their checkpoints up to STEPS (keep STEPS the same in both calls: one schedule) and evaluates
-# again; stage 0 and stage 1 are reused as the first call left them. A call whose END leaves under 30 s
-# after stage 3 skips the evaluations (it only trains; the next resumes). The call stops when stage 0 ran
-# under half its steps before PT_END: every later stage would start from an untrained tower.
+# names `name` (its own sketches) and `name_gt` (ground-truth sketches) to evaluate it. NOISE=M injects
+# demonstration noise of M metres into the training episodes (`mjx_envs.generate --action-noise`, DART;
+# held-out episodes stay clean); NOISE_<task>=M overrides it for one task. REF_BOX=1 gives the sketches
+# the reference block's box (`--reference-box`, for generation and the closed loop).
+# RESUME=1 (a second call on the same warm machine) resumes every stage-3 run from its checkpoint up to
+# STEPS (keep STEPS the same in both calls: one schedule) and evaluates again; stage 0 and stage 1 are
+# reused as the first call left them. A call whose END leaves under 30 s after stage 3 skips the
+# evaluations (it only trains; the next resumes). The call stops when stage 0 ran under half its steps
+# before PT_END: every later stage would start from an untrained tower.
 # Everything lands in $OUT/a2b.tgz (re-packed after every phase, so a cut-off call still brings back what
 # finished). EXEC=N executes N actions of every chunk in every row (`--replan-every N`; the full_replan row
 # keeps REPLAN); SEED picks the held-out layouts (default 1000). Rows `full_grounded` / `<alt>_grounded`
@@ -50,8 +51,9 @@ el() { echo "[$(( $(date +%s) - T0 )) s] $*" | tee -a $O/phases.log; tar czf "$O
 el "data: ${TASKS[*]} x $EPISODES train + $HELDOUT held-out episodes at $SIZE px"
 [ -d $R/data/train ] && el "data: reusing $R/data" || {
 for t in "${TASKS[@]}"; do
+  n=NOISE_$t
   python -m mjx_envs.generate --task $t --episodes $EPISODES --out $R/data/$t --image-size $SIZE --chunk 200 \
-    --action-noise ${NOISE:-0} --no-progress "${RB[@]}" > $O/gen_$t.log 2>&1 &
+    --action-noise ${!n:-${NOISE:-0}} --no-progress "${RB[@]}" > $O/gen_$t.log 2>&1 &
   python -m mjx_envs.generate --task $t --episodes $HELDOUT --out $R/data/heldout_$t --image-size $SIZE \
     --seed 7 --chunk 200 --no-progress "${RB[@]}" > $O/gen_heldout_$t.log 2>&1 &
 done
