@@ -60,10 +60,9 @@ done
 wait
 python - "$R/data" "${TASKS[@]}" <<'EOF'
 import sys
-from sketcher_jax.data import EpisodeReader, write_dataset
+from sketcher_jax.data import merge_datasets
 root, tasks = sys.argv[1], sys.argv[2:]
-readers = [EpisodeReader(f"{root}/{t}") for t in tasks]
-info = write_dataset(f"{root}/train", (r[i] for r in readers for i in range(len(r))), name="a2b")
+info = merge_datasets(f"{root}/train", [f"{root}/{t}" for t in tasks], name="a2b")  # shards hard-linked
 print("merged", info["num_episodes"], "episodes")
 EOF
 }
@@ -100,6 +99,20 @@ train() {  # $1 = row name, $2 = stop time (s from start), $3 = stage, rest = co
   echo "train $1 exit $?" >> $O/phases.log; cp $R/$1/metrics.jsonl $O/metrics_$1.jsonl
   python -m train.export --workdir $R/$1 --out $R/$1/export --overwrite > $O/export_$1.log 2>&1
 }
+CORPUS=0
+if (( S1_STEPS > 0 )) && [ ! -d $R/stage1/export ]; then  # stage 1's corpus, built on the CPU beside stage 0
+  python - $R/data/train $VARIANT > $O/corpus.log 2>&1 <<'EOF' &
+import sys, time
+from configs.stage1 import get_config
+from sketcher_jax.models import get_model_config
+from train.input import stage1_corpus
+t, cfg = time.time(), get_config(sys.argv[2])
+cfg.data.path = sys.argv[1]
+path = stage1_corpus(cfg, get_model_config(sys.argv[2]).vision.image_size)
+print(f"stage-1 corpus {path} in {time.time() - t:.0f} s")
+EOF
+  CORPUS=$!
+fi
 INIT=()
 if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to locate named objects
   el "train: vision pre-training ($PT_STEPS steps)"
@@ -115,6 +128,7 @@ if (( ${PT_STEPS:-0} > 0 )); then  # stage 0: the vision tower pre-trained to lo
   fi
 fi
 PT_INIT=("${INIT[@]}")
+(( CORPUS )) && { wait $CORPUS; el "$(tail -n 1 $O/corpus.log)"; }
 if (( S1_STEPS > 0 )); then
   S1_END=${S1_END:-$(( TRAIN_END / 3 ))}
   el "train: stage 1 ($S1_STEPS steps, stopped at $S1_END s)"

@@ -22,6 +22,7 @@ from sketcher_jax.data import (
     PipelineConfig,
     PolicyIO,
     SampleConfig,
+    ensure_corpus,
     mode_split,
     policy_norm_stats,
     read_info,
@@ -65,6 +66,18 @@ def ensure_dataset(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
         seed=cfg.seed,
         image_size=image_size,
     )
+
+
+def corpus_cache(cfg: ml_collections.ConfigDict) -> Path:
+    """Where stage 1 (and stage 3's replay) cache the stage-1 corpus of an episode dataset."""
+    return Path(cfg.data.cache_dir).expanduser() / "corpora"
+
+
+def stage1_corpus(cfg: ml_collections.ConfigDict, image_size: int) -> Path:
+    """The stage-1 corpus `make_input` reads for `cfg` at the model's `image_size`, built on first use
+    (decoding every episode: 125 s for 2,187 episodes on the GPU host). Build it ahead, beside stage 0,
+    and stage 1 starts at once."""
+    return ensure_corpus(ensure_dataset(cfg, image_size), corpus_cache(cfg), image_size=image_size)
 
 
 def check_dims(info: dict, io: PolicyIO, mcfg: ModelConfig, variant: str) -> None:
@@ -150,7 +163,7 @@ def make_input(
         seq,
         pcfg,
         corpora=tuple(cfg.data.corpora),
-        cache_dir=Path(cfg.data.cache_dir).expanduser() / "corpora",
+        cache_dir=corpus_cache(cfg),
     )
     return Input(dataset, path, samples, epoch_size, micro, text_len, parts)
 

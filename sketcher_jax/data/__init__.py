@@ -25,6 +25,7 @@ from sketcher_jax.data.episodes import (
     Episode,
     EpisodeReader,
     Subtask,
+    merge_datasets,
     read_info,
     write_dataset,
 )
@@ -120,6 +121,7 @@ __all__ = [
     "stage_dataset",
     "text_dataset",
     "unnormalize",
+    "merge_datasets",
     "write_dataset",
     "write_rlds",
 ]

@@ -139,6 +139,18 @@ def test_stage_datasets(episodes_dir, sequences, config, tmp_path):
         corpora.stage_dataset(4, episodes_dir, sequences, config)
 
 
+def test_stage1_corpus_built_ahead_is_the_one_stage1_reads(episodes_dir, sequences, config, tmp_path):
+    from configs.stage1 import get_config
+    from train.input import corpus_cache, stage1_corpus
+
+    cfg = get_config("tiny")
+    cfg.data.path, cfg.data.cache_dir = str(episodes_dir), str(tmp_path)
+    built = stage1_corpus(cfg, config.samples.image_size)  # what gpu_a2b.sh runs beside stage 0
+    assert built.parent == corpus_cache(cfg) and (built / "dataset_info.json").is_file()
+    _, n = corpora.stage_dataset(1, episodes_dir, sequences, config, cache_dir=corpus_cache(cfg))
+    assert n == 3 * 13 and os.listdir(corpus_cache(cfg)) == [built.name]  # read, not built again
+
+
 def test_text_dataset_restore_exact(episodes_dir, sequences, config, tmp_path):
     corpora.build_stage1_corpus(episodes_dir, tmp_path / "s1", image_size=16)
     ds = corpora.text_dataset([tmp_path / "s1"], sequences, config)

@@ -15,6 +15,7 @@ from sketcher_jax.data import (
     DatasetNotFoundError,
     Episode,
     EpisodeReader,
+    merge_datasets,
     read_info,
     write_dataset,
 )
@@ -115,6 +116,30 @@ def test_write_read(tmp_path):
     assert read_info(path)["features"]["base_rgb"] == {"shape": [S.SIZE, S.SIZE, 3], "dtype": "uint8"}
     with pytest.raises(IndexError):
         reader[5]
+
+
+def test_merge_datasets_links_shards_and_matches_write_dataset(tmp_path):
+    eps = [S.episode(i, annotated=i != 1) for i in range(5)]
+    write_dataset(tmp_path / "a", eps[:3], episodes_per_shard=2)
+    write_dataset(tmp_path / "b", eps[3:])
+    info = merge_datasets(tmp_path / "m", [tmp_path / "a", tmp_path / "b"], name="ab")
+    ref = write_dataset(tmp_path / "ref", eps)
+    assert info["num_episodes"] == 5 and len(info["files"]) == 3 and info["name"] == "ab"
+    assert [e["shard"] for e in info["episodes"]] == [0, 0, 1, 2, 2]
+    reader = EpisodeReader(tmp_path / "m")  # every record checked against its crc32
+    for i in range(5):
+        assert_same(reader[i], eps[i])
+    assert [e["reasoning_steps"] for e in info["episodes"]] == [e["reasoning_steps"] for e in ref["episodes"]]
+    assert reader.norm_stats().to_dict() == EpisodeReader(tmp_path / "ref").norm_stats().to_dict()
+    linked = os.stat(tmp_path / "m" / info["files"][2]).st_ino
+    assert linked == os.stat(tmp_path / "b" / read_info(tmp_path / "b")["files"][0]).st_ino  # not a copy
+    with pytest.raises(FileExistsError):
+        merge_datasets(tmp_path / "m", [tmp_path / "a"])
+    other = dataclasses.replace(eps[0], base_rgb=eps[0].base_rgb[:, :4], wrist_rgb=eps[0].wrist_rgb[:, :4])
+    write_dataset(tmp_path / "c", [other])
+    with pytest.raises(DatasetError, match="features"):
+        merge_datasets(tmp_path / "bad", [tmp_path / "a", tmp_path / "c"])
+    assert not (tmp_path / "bad").exists()
 
 
 def test_atomic_write(tmp_path):
