@@ -35,6 +35,12 @@ of grasping their current subtask's object, in order (each stage implies the one
 `DESCEND_M`), `close` (and the fingers closed by more than `CLOSE_M`), `lift` (the object's centre
 `LIFT_M` above its resting height, the expert's own test, while closed over it). It says where a
 failing policy stops.
+
+Placement (expert and agent): `placement` says how precisely the first lifted object was put down, for
+a failing policy that grasps: when the fingers first open again after the lift, the object's distance
+from its subtask's goal in x, y (`xy_mm`) and in height (`dz_mm`; a block that missed the one below
+falls by its height), medians and 90th percentiles over the episodes that released one (`n`). A stack
+holds within 0.7 block half-sizes (about 14 mm; `tasks.base.on_top`).
 """
 
 from __future__ import annotations
@@ -135,6 +141,54 @@ def funnel_fn(env):
     return jax.jit(lambda seen, s: seen | jax.vmap(one)(s))
 
 
+def placement_init(batch: int) -> dict[str, jax.Array]:
+    """The `placement_fn` carry of `batch` envs: nothing lifted, nothing placed."""
+    return {
+        "k": jnp.full((batch,), -1, jnp.int32),  # the subtask whose object was first lifted
+        "done": jnp.zeros((batch,), bool),
+        "xy": jnp.full((batch,), jnp.nan, jnp.float32),
+        "dz": jnp.full((batch,), jnp.nan, jnp.float32),
+    }
+
+
+@functools.cache
+def placement_fn(env):
+    """jitted f(carry, State[B]) -> carry: the first release after a lift, measured against the goal of
+    the subtask the object was lifted for (module docstring, "Placement"); on the device like
+    `funnel_fn`."""
+
+    def one(c, s):
+        d, tvars = s.data, s.info["task"]
+        k_now = env.current_subtask(s.info)
+        obj, _, _ = env.task.goal(env, d, tvars, k_now)
+        p = env.obj_pos(d)[obj]
+        held = env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M
+        near = jnp.linalg.norm(env.ee_pos(d)[:2] - p[:2]) < REACH_M
+        lifted = held & near & (p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M)  # as the funnel's `lift`
+        k = jnp.where((c["k"] < 0) & lifted, k_now, c["k"])
+        obj_k, goal, _ = env.task.goal(env, d, tvars, jnp.maximum(k, 0))
+        err = env.obj_pos(d)[obj_k] - goal
+        now = (k >= 0) & ~c["done"] & ~held
+        return {
+            "k": k,
+            "done": c["done"] | now,
+            "xy": jnp.where(now, jnp.linalg.norm(err[:2]), c["xy"]),
+            "dz": jnp.where(now, err[2], c["dz"]),
+        }
+
+    return jax.jit(jax.vmap(one))
+
+
+def placement_summary(placed: np.ndarray, xy: np.ndarray, dz: np.ndarray) -> dict[str, Any]:
+    """The `placement` metrics of episodes (placed bool[N], xy / dz f[N] in metres)."""
+    mm = {"xy_mm": 1000 * xy[placed], "dz_mm": 1000 * dz[placed]}
+    out: dict[str, Any] = {"n": int(placed.sum())}
+    for name, v in mm.items():
+        out[f"{name}_median"] = float(np.median(v)) if v.size else None
+        out[f"{name}_p90"] = float(np.percentile(np.abs(v), 90)) if v.size else None
+    return out
+
+
 # Folded into the seed before evaluation keys are split off: a key stream of its own, disjoint from the
 # training episodes' (`generate._episode_keys` folds in the task name's crc32 instead).
 EVAL_STREAM = zlib.crc32(b"mjx_envs.evaluate:held-out") & 0x7FFFFFFF
@@ -154,9 +208,12 @@ def _chunks(seed: int, num_envs: int, chunk: int) -> tuple[jax.Array, int]:
     return jnp.concatenate([rngs, jnp.repeat(rngs[-1:], n - num_envs, axis=0)]), chunk
 
 
-def _final(env, state, funnel: jax.Array) -> dict[str, np.ndarray]:
+def _final(env, state, funnel: jax.Array, placed: dict) -> dict[str, np.ndarray]:
     return {
         "funnel": np.asarray(funnel),
+        "placed": np.asarray(placed["done"]),
+        "place_xy": np.asarray(placed["xy"]),
+        "place_dz": np.asarray(placed["dz"]),
         "success": np.asarray(state.metrics["success"]) > 0,
         "failed": np.asarray(state.info["failed"]),
         "sub": np.asarray(state.info["subtask_done"], np.float64),
@@ -195,6 +252,7 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "subtask_completion": per_subtask,
         "subtask_completion_mean": float((sub * active).sum() / max(active.sum(), 1)),
         "grasp_funnel": {name: float(cat["funnel"][:, i].mean()) for i, name in enumerate(FUNNEL)},
+        "placement": placement_summary(cat["placed"], cat["place_xy"], cat["place_dz"]),
         "disturbed_rate": float(cat["disturbed"].mean()),
         "episode_length_mean": float(ok_len.mean()) if ok_len.size else None,
         "episode_length_median": float(np.median(ok_len)) if ok_len.size else None,
@@ -237,14 +295,14 @@ def evaluate_expert(
     for c in range(nchunks):
         t0 = time.time()
         state, es = reset(rngs[c * chunk : (c + 1) * chunk])
-        funnel = jnp.zeros((chunk, len(FUNNEL)), bool)
+        funnel, placed = jnp.zeros((chunk, len(FUNNEL)), bool), placement_init(chunk)
         for t in range(max_steps):
             if writer is not None and c == 0:
                 _, observe, _ = batched_env_fns(env)
                 ego, _, gt = jax.device_get(observe(state))
                 _record(env, writer, state, ego, gt, None, "expert")
             state, es = step(state, es)
-            funnel = funnel_fn(env)(funnel, state)
+            funnel, placed = funnel_fn(env)(funnel, state), placement_fn(env)(placed, state)
             if t == 0:
                 jax.block_until_ready(state)
                 if c == 0:
@@ -255,7 +313,7 @@ def evaluate_expert(
                 bar.update(1)
         jax.block_until_ready(state)
         run_s += time.time() - t1
-        finals.append(_final(env, state, funnel))
+        finals.append(_final(env, state, funnel, placed))
     if bar is not None:
         bar.close()
     if writer is not None:
@@ -524,7 +582,7 @@ def evaluate_agent(
         key, sub = jax.random.split(key)
         agent.reset(instructions, sub)
         episodes = _EpisodeLog(env, tvars, chunk)
-        funnel = jnp.zeros((chunk, len(FUNNEL)), bool)
+        funnel, placed = jnp.zeros((chunk, len(FUNNEL)), bool), placement_init(chunk)
         local = {"render_s": 0.0, "physics_s": 0.0}
         ran = max_steps
         for t in range(max_steps):
@@ -554,7 +612,7 @@ def evaluate_agent(
             t2 = time.perf_counter()
             state = jax.block_until_ready(step(state, jnp.asarray(actions)))
             local["physics_s"] += time.perf_counter() - t2
-            funnel = funnel_fn(env)(funnel, state)
+            funnel, placed = funnel_fn(env)(funnel, state), placement_fn(env)(placed, state)
             if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
                 compile_s = time.perf_counter() - t_chunk
                 bar = cli.progress_bar(nchunks * max_steps, f"{env.task.name} agent", "step", progress)
@@ -573,7 +631,7 @@ def evaluate_agent(
             timers[k] += local[k]
         for k in COUNTERS:
             counts[k].append(agent.counts[k])
-        finals.append(_final(env, state, funnel))
+        finals.append(_final(env, state, funnel, placed))
         causes += [
             None if ok else attribute_failure(rec, reasoning=policy.ablation.reasoning)
             for ok, rec in zip(finals[-1]["success"], episodes.records)
@@ -751,6 +809,12 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
         f"subtasks {[None if x is None else round(x, 3) for x in metrics['subtask_completion']]} -> {a.out}"
     )
+    place = metrics["placement"]
+    if place["n"]:
+        print(
+            f"  first placement ({place['n']} released): x/y error {place['xy_mm_median']:.1f} mm median, "
+            f"{place['xy_mm_p90']:.1f} mm p90; height {place['dz_mm_median']:+.1f} mm median"
+        )
     if "open_loop" in metrics:
         from sketcher_jax.agent import format_report
 

@@ -31,6 +31,7 @@ def test_expert_metrics_and_video(tmp_path):
     assert m["policy"] == "expert" and m["num_envs"] == 3 and len(m["episode_lengths"]) == 3
     assert m["success_rate"] == 1.0 and m["subtask_completion"] == [1.0]
     assert m["grasp_funnel"] == dict.fromkeys(evaluate.FUNNEL, 1.0)  # the expert passes every stage
+    assert m["placement"]["n"] == 3 and m["placement"]["xy_mm_p90"] < 2.0  # and puts the block down there
     assert m["env_config"]["reference_box"] is False and m["env_config"]["disturb_prob"] == 0.0
     assert sorted(p.name for p in video.iterdir()) == ["place_a2b_left_env0.mp4"]
     cap = cv2.VideoCapture(str(video / "place_a2b_left_env0.mp4"))
@@ -315,3 +316,30 @@ def test_funnel_stages_imply_the_ones_before():
     state = state.replace(data=state.data.replace(xpos=xpos, qpos=qpos))
     seen = np.asarray(evaluate.funnel_fn(env)(np.zeros((2, len(evaluate.FUNNEL)), bool), state))
     np.testing.assert_array_equal(seen, [[False] * 4, [True] * 4])
+
+
+def test_placement_is_measured_at_the_first_release_after_a_lift():
+    """Env 0 lifts its block in closed fingers, then opens them with the block 10 mm beside its goal:
+    the placement is 10 mm off in x, y; env 1 never lifts, so it has no placement."""
+    env = mjx_envs.make("place_a2b_left", image_width=32, image_height=32)
+    reset, _, _ = evaluate.batched_env_fns(env)
+    state = reset(evaluate.eval_keys(0, 2))
+    body = env.obj_body[np.asarray(state.info["task"]["objs"][:, 0])]
+    goal = np.asarray(jax.vmap(lambda s: env.task.goal(env, s.data, s.info["task"], 0)[1])(state))
+    xpos, qpos = np.array(state.data.xpos), np.array(state.data.qpos)
+    xpos[0, body[0], 2] += 0.05
+    qpos[0, 0:3], qpos[0, 4:6] = xpos[0, body[0]], 0.01  # env 0: the block held up in closed fingers
+    carry = evaluate.placement_fn(env)(
+        evaluate.placement_init(2), state.replace(data=state.data.replace(xpos=xpos, qpos=qpos))
+    )
+    assert np.asarray(carry["k"]).tolist() == [0, -1] and not np.asarray(carry["done"]).any()
+    xpos[0, body[0]] = goal[0] + [0.0, 0.01, 0.0]
+    qpos[0, 4:6] = mjx_envs.scene.FINGER_OPEN  # released beside the goal
+    carry = evaluate.placement_fn(env)(carry, state.replace(data=state.data.replace(xpos=xpos, qpos=qpos)))
+    assert np.asarray(carry["done"]).tolist() == [True, False]
+    np.testing.assert_allclose(np.asarray(carry["xy"])[0], 0.01, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(carry["dz"])[0], 0.0, atol=1e-6)
+    m = evaluate.placement_summary(
+        np.asarray(carry["done"]), np.asarray(carry["xy"]), np.asarray(carry["dz"])
+    )
+    assert m["n"] == 1 and m["xy_mm_median"] == pytest.approx(10.0, abs=1e-3)
