@@ -17,8 +17,8 @@ them), and sigma is in pixels: how well the reasoner has to place them.
         --sigma 0,5,10,20,40 --out runs/privileged
     python benchmarks/privileged_bc.py --features sketch --integer --sigma 0,1,2,4 --out runs/priv_sketch
 
-Prints one JSON line per sigma (success, 95 % Wilson interval, grasp funnel) and writes them to
-`OUT/privileged_bc.json`. No images are rendered, so it runs in minutes on the CPU.
+Prints one JSON line per sigma (success, 95 % Wilson interval, grasp funnel, subtasks, placement) and
+writes them to `OUT/privileged_bc.json`. No images are rendered, so it runs in minutes on the CPU.
 """
 
 from __future__ import annotations
@@ -36,7 +36,15 @@ from flax import linen as nn
 
 import mjx_envs
 from mjx_envs import expert, sketch_gt
-from mjx_envs.evaluate import FUNNEL, eval_keys, funnel_fn, wilson_interval
+from mjx_envs.evaluate import (
+    FUNNEL,
+    eval_keys,
+    funnel_fn,
+    placement_fn,
+    placement_init,
+    placement_summary,
+    wilson_interval,
+)
 from mjx_envs.generate import NOISE_STREAM, _episode_keys
 from mjx_envs.tasks.base import wrap_period
 
@@ -66,17 +74,22 @@ def latch_sketch(env, s, latch: jax.Array) -> jax.Array:
     return jnp.where(latch[0] == new[0], latch, new)
 
 
-def sketch_features(env, s, latch: jax.Array, offset: jax.Array, integer: bool) -> jax.Array:
+def sketch_features(
+    env, s, latch: jax.Array, offset: jax.Array, integer: bool, subtask: bool = False
+) -> jax.Array:
     """`--features sketch`, f32[F]: pose + fingers and the latched sketch's grasp point and goal star
     (px / image width), each shifted by `offset` f32[2, 2] px and, with `integer`, rounded to whole
-    pixels as the reasoning text writes them. The policy must map pixels to the table itself."""
+    pixels as the reasoning text writes them. The policy must map pixels to the table itself; with
+    `subtask` it is also told which subtask the sketch is for (the height a pixel lies at can depend on
+    it: a stack's second goal is one block higher than its first)."""
     uv = latch[1:].reshape(2, 2) + offset
     uv = jnp.round(uv) if integer else uv
     pose = s.obs["state"][:6]
-    return jnp.concatenate([pose, uv.reshape(-1) / env.config.image_width]).astype(jnp.float32)
+    extra = latch[:1] if subtask else latch[:0]
+    return jnp.concatenate([pose, uv.reshape(-1) / env.config.image_width, extra]).astype(jnp.float32)
 
 
-def make_features(env, mode: str, integer: bool):
+def make_features(env, mode: str, integer: bool, subtask: bool = False):
     """(first latch f32[5] of a fresh state, f(s, latch, offset) -> (features, next latch)); one env."""
     none = jnp.full((5,), -1.0)
     if mode == "state":
@@ -84,7 +97,7 @@ def make_features(env, mode: str, integer: bool):
 
     def f(s, latch, off):
         latch = latch_sketch(env, s, latch)
-        return sketch_features(env, s, latch, off, integer), latch
+        return sketch_features(env, s, latch, off, integer, subtask), latch
 
     return none, f
 
@@ -174,11 +187,11 @@ def train(x: np.ndarray, y: np.ndarray, *, steps: int, batch: int, lr: float, se
 def evaluate(env, feat, policy, num_envs: int, seed: int, execute: int, sigma: float, chunk: int):
     """Closed loop on the held-out layouts with a per-episode perception offset of N(0, sigma^2) per
     axis (x, y in m, or u, v in px for sketch features), `chunk` envs at a time: (success bool[B],
-    funnel bool[B, 4])."""
+    funnel bool[B, 4], subtasks done f64[B, S], `evaluate.placement_summary`, solved at some step bool[B])."""
     latch0, features_fn = feat
     keys = eval_keys(seed, num_envs)
     offsets = sigma * jax.random.normal(jax.random.PRNGKey(seed + 1), (num_envs, 2, 2))
-    funnel = funnel_fn(env)
+    funnel, place = funnel_fn(env), placement_fn(env)
     reset = jax.jit(jax.vmap(lambda k: (env.reset(k), latch0)))
     env_step = jax.jit(jax.vmap(env.step))
 
@@ -188,19 +201,29 @@ def evaluate(env, feat, policy, num_envs: int, seed: int, execute: int, sigma: f
         f, latch = jax.vmap(features_fn)(s, latch, off)
         return policy(f).at[..., :POSE_DIMS].add(s.obs["state"][:, None, :POSE_DIMS]), latch
 
-    ok, seen_all = [], []
+    ok, seen_all, subs, placed, solved = [], [], [], [], []
     for lo in range(0, num_envs, chunk):
         sl = slice(lo, min(lo + chunk, num_envs))
         s, latch = reset(keys[sl])
-        seen = jnp.zeros((s.obs["state"].shape[0], len(FUNNEL)), bool)
+        seen, pl = jnp.zeros((s.obs["state"].shape[0], len(FUNNEL)), bool), placement_init(len(keys[sl]))
         for t in range(env.max_steps):
             if t % execute == 0:
                 actions, latch = act(s, latch, offsets[sl])
             s = env_step(s, actions[:, t % execute])
-            seen = funnel(seen, s)
+            seen, pl = funnel(seen, s), place(pl, s)
         ok.append(np.asarray(s.metrics["success"]) > 0)
         seen_all.append(np.asarray(seen))
-    return np.concatenate(ok), np.concatenate(seen_all)
+        subs.append(np.asarray(s.info["subtask_done"], np.float64))
+        solved.append(np.asarray(s.info["success_step"]) >= 0)
+        placed.append([np.asarray(pl[k]) for k in ("done", "xy", "dz")])
+    placement = placement_summary(*(np.concatenate(v) for v in zip(*placed)))
+    return (
+        np.concatenate(ok),
+        np.concatenate(seen_all),
+        np.concatenate(subs),
+        placement,
+        np.concatenate(solved),
+    )
 
 
 def main(argv=None) -> int:
@@ -223,12 +246,13 @@ def main(argv=None) -> int:
     )
     p.add_argument("--image-size", type=int, default=64, help="ego image the sketch is projected into")
     p.add_argument("--integer", action="store_true", help="sketch coordinates rounded to whole pixels")
+    p.add_argument("--subtask", action="store_true", help="sketch features: add the subtask index")
     p.add_argument("--sigma", default="0,5,10,20,40", help="perception errors: mm (state) or px (sketch)")
     p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     env = mjx_envs.make(a.task, image_width=a.image_size, image_height=a.image_size)
-    feat = make_features(env, a.features, a.integer)
+    feat = make_features(env, a.features, a.integer, a.subtask)
     scale = 1e-3 if a.features == "state" else 1.0
     t0 = time.time()
     f, act, pose = collect(env, feat, a.episodes, a.action_noise, seed=0, chunk=a.chunk)
@@ -245,19 +269,24 @@ def main(argv=None) -> int:
     rows = []
     for sigma in (float(v) for v in a.sigma.split(",")):
         t = time.time()
-        ok, seen = evaluate(
+        ok, seen, subs, placement, solved = evaluate(
             env, feat, policy, a.num_envs, a.seed, a.execute or a.horizon, sigma * scale, a.chunk
         )
         lo, hi = wilson_interval(int(ok.sum()), len(ok))
         row = {
             "task": a.task,
-            "features": a.features + (" (integer px)" if a.integer and a.features == "sketch" else ""),
+            "features": a.features
+            + (" (integer px)" if a.integer and a.features == "sketch" else "")
+            + (" + subtask" if a.subtask and a.features == "sketch" else ""),
             "sigma": sigma,
             "unit": "mm" if a.features == "state" else "px",
             "success": int(ok.sum()),
             "n": len(ok),
             "ci95": [round(lo, 3), round(hi, 3)],
+            "solved": int(solved.sum()),  # the check passed at some step (evaluate's solved_rate)
             "funnel": dict(zip(FUNNEL, seen.sum(0).tolist())),
+            "subtask_completion": [round(v, 3) for v in subs.mean(0).tolist()],
+            "placement": {k: v if v is None or k == "n" else round(v, 2) for k, v in placement.items()},
             "eval_s": round(time.time() - t, 1),
         }
         rows.append(row)

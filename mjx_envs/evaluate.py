@@ -239,7 +239,7 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
     per_subtask = [
         float((sub[:, j] * active[:, j]).sum() / used[j]) if used[j] else None for j in range(len(used))
     ]
-    k = int(success.sum())
+    k, solved = int(success.sum()), int((lengths >= 0).sum())
     lo, hi = wilson_interval(k, num_envs)
     ok_len = lengths[success & (lengths > 0)]
     return {
@@ -248,6 +248,10 @@ def summarize(env, finals: list[dict], num_envs: int, **extra) -> dict:
         "success_rate": k / num_envs,
         "success_ci95": [lo, hi],
         "num_success": k,
+        # the check passed at some step (the episode would have ended there, as RoboTwin and LIBERO stop
+        # at success), even if later actions undid it: success_rate counts only what holds at the end
+        "solved_rate": solved / num_envs,
+        "solved_ci95": list(wilson_interval(solved, num_envs)),
         "physics_failure_rate": float(failed.mean()),  # episodes whose physics blew up
         "subtask_completion": per_subtask,
         "subtask_completion_mean": float((sub * active).sum() / max(active.sum(), 1)),
@@ -809,6 +813,8 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
         f"subtasks {[None if x is None else round(x, 3) for x in metrics['subtask_completion']]} -> {a.out}"
     )
+    if metrics["solved_rate"] != metrics["success_rate"]:
+        print(f"  solved at some step: {metrics['solved_rate']:.3f} (then undone in the others)")
     place = metrics["placement"]
     if place["n"]:
         print(

@@ -32,6 +32,7 @@ def test_expert_metrics_and_video(tmp_path):
     assert m["success_rate"] == 1.0 and m["subtask_completion"] == [1.0]
     assert m["grasp_funnel"] == dict.fromkeys(evaluate.FUNNEL, 1.0)  # the expert passes every stage
     assert m["placement"]["n"] == 3 and m["placement"]["xy_mm_p90"] < 2.0  # and puts the block down there
+    assert m["solved_rate"] == 1.0
     assert m["env_config"]["reference_box"] is False and m["env_config"]["disturb_prob"] == 0.0
     assert sorted(p.name for p in video.iterdir()) == ["place_a2b_left_env0.mp4"]
     cap = cv2.VideoCapture(str(video / "place_a2b_left_env0.mp4"))
@@ -343,3 +344,29 @@ def test_placement_is_measured_at_the_first_release_after_a_lift():
         np.asarray(carry["done"]), np.asarray(carry["xy"]), np.asarray(carry["dz"])
     )
     assert m["n"] == 1 and m["xy_mm_median"] == pytest.approx(10.0, abs=1e-3)
+
+
+def test_a_success_undone_later_counts_as_solved_not_as_success():
+    env = mjx_envs.make("place_a2b_left", image_width=32, image_height=32)
+    final = {
+        "funnel": np.ones((3, len(evaluate.FUNNEL)), bool),
+        "placed": np.zeros(3, bool),
+        "place_xy": np.full(3, np.nan),
+        "place_dz": np.full(3, np.nan),
+        "success": np.array([True, False, False]),  # the check at the last step
+        "failed": np.zeros(3, bool),
+        "sub": np.ones((3, 1)),
+        "active": np.ones((3, 1), bool),
+        "len": np.array([20, 31, -1]),  # env 1 was solved at step 31, then knocked apart
+        "disturbed": np.zeros(3, bool),
+    }
+    m = evaluate.summarize(env, [final], 3)
+    assert m["success_rate"] == pytest.approx(1 / 3) and m["solved_rate"] == pytest.approx(2 / 3)
+    assert m["solved_ci95"] == pytest.approx(list(evaluate.wilson_interval(2, 3)))
+    assert m["placement"] == {
+        "n": 0,
+        "xy_mm_median": None,
+        "xy_mm_p90": None,
+        "dz_mm_median": None,
+        "dz_mm_p90": None,
+    }
