@@ -122,23 +122,23 @@ REACH_M, DESCEND_M, CLOSE_M, LIFT_M = 0.015, 0.02, 0.005, 0.03  # grasp funnel t
 FUNNEL = ("reach", "descend", "close", "lift")
 
 
+def grasp_stages(env, s) -> jax.Array:
+    """bool[4]: the grasp stages (`FUNNEL`) one env is in now, for the object of its current subtask."""
+    d = s.data
+    obj, _, _ = env.task.goal(env, d, s.info["task"], env.current_subtask(s.info))
+    p, ee = env.obj_pos(d)[obj], env.ee_pos(d)
+    reach = jnp.linalg.norm(ee[:2] - p[:2]) < REACH_M
+    descend = reach & (ee[2] < p[2] + DESCEND_M)
+    close = descend & (env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M)
+    lift = close & (p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M)  # raised in the closed gripper
+    return jnp.stack([reach, descend, close, lift])
+
+
 @functools.cache
 def funnel_fn(env):
-    """jitted f(seen bool[B, 4], State[B]) -> seen | the grasp stages (`FUNNEL`) each env is in now, for
-    the object of its current subtask (module docstring). It stays on the device: the loops read it once
-    per chunk, so it adds no host sync to a control step."""
-
-    def one(s):
-        d = s.data
-        obj, _, _ = env.task.goal(env, d, s.info["task"], env.current_subtask(s.info))
-        p, ee = env.obj_pos(d)[obj], env.ee_pos(d)
-        reach = jnp.linalg.norm(ee[:2] - p[:2]) < REACH_M
-        descend = reach & (ee[2] < p[2] + DESCEND_M)
-        close = descend & (env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M)
-        lift = close & (p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M)  # raised in the closed gripper
-        return jnp.stack([reach, descend, close, lift])
-
-    return jax.jit(lambda seen, s: seen | jax.vmap(one)(s))
+    """jitted f(seen bool[B, 4], State[B]) -> seen | `grasp_stages` of each env (module docstring). It
+    stays on the device: the loops read it once per chunk, so it adds no host sync to a control step."""
+    return jax.jit(lambda seen, s: seen | jax.vmap(lambda one: grasp_stages(env, one))(s))
 
 
 def placement_init(batch: int) -> dict[str, jax.Array]:
@@ -159,13 +159,8 @@ def placement_fn(env):
 
     def one(c, s):
         d, tvars = s.data, s.info["task"]
-        k_now = env.current_subtask(s.info)
-        obj, _, _ = env.task.goal(env, d, tvars, k_now)
-        p = env.obj_pos(d)[obj]
         held = env.finger_opening(d) < scene.FINGER_OPEN - CLOSE_M
-        near = jnp.linalg.norm(env.ee_pos(d)[:2] - p[:2]) < REACH_M
-        lifted = held & near & (p[2] > jnp.asarray(env.obj_half)[obj] + LIFT_M)  # as the funnel's `lift`
-        k = jnp.where((c["k"] < 0) & lifted, k_now, c["k"])
+        k = jnp.where((c["k"] < 0) & grasp_stages(env, s)[3], env.current_subtask(s.info), c["k"])
         obj_k, goal, _ = env.task.goal(env, d, tvars, jnp.maximum(k, 0))
         err = env.obj_pos(d)[obj_k] - goal
         now = (k >= 0) & ~c["done"] & ~held
