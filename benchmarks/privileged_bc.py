@@ -11,11 +11,14 @@ goal positions it is given: a grounding error of sigma mm. The success-vs-sigma 
 vision pathway has to locate things before any policy trained this way can succeed. With `--features
 sketch` it is given the sketch's grasp point and goal star in ego-image pixels instead (latched at the
 subtask's start, as the agent keeps its sketch; `--integer` rounds them as the reasoning text writes
-them), and sigma is in pixels: how well the reasoner has to place them.
+them), and sigma is in pixels: how well the reasoner has to place them. `--plane` gives those points in
+table coordinates through the calibrated camera instead, and `--add` appends exact privileged parts to
+them: which part of what the position clone knows the sketch clone lacks.
 
     python benchmarks/privileged_bc.py --task place_a2b_left --episodes 350 --action-noise 0.03 \
         --sigma 0,5,10,20,40 --out runs/privileged
     python benchmarks/privileged_bc.py --features sketch --integer --sigma 0,1,2,4 --out runs/priv_sketch
+    python benchmarks/privileged_bc.py --features sketch --integer --add goal --sigma 0   # + the exact goal
 
 Prints one JSON line per sigma (success, 95 % Wilson interval, grasp funnel, subtasks, placement) and
 writes them to `OUT/privileged_bc.json`. No images are rendered, so it runs in minutes on the CPU.
@@ -35,6 +38,7 @@ import optax
 from flax import linen as nn
 
 import mjx_envs
+from mjx_envs import camera as cam
 from mjx_envs import expert, sketch_gt
 from mjx_envs.evaluate import (
     FUNNEL,
@@ -51,53 +55,72 @@ from mjx_envs.tasks.base import wrap_period
 POSE_DIMS = 4  # x, y, z, yaw: the dims delta actions are taken from (PolicyIO.delta_action_dims)
 
 
-def features(env, s, offset: jax.Array) -> jax.Array:
-    """`--features state`, f32[F] for one env: pose + fingers, and the current subtask's object and goal
-    relative to the gripper, each shifted by the perception error `offset` f32[2, 2] (m, x / y)."""
+def privileged(env, s) -> dict[str, jax.Array]:
+    """What the simulator knows of one env that a perfect perception would: the current subtask's object
+    `object` f32[3] and goal `goal` f32[3] relative to the gripper (m), and `yaw` f32[2] (the object's yaw
+    relative to the gripper's, the goal's yaw change)."""
     d = s.data
     k = env.current_subtask(s.info)
     obj, goal, dyaw = env.task.goal(env, d, s.info["task"], k)
     ee, yaw = env.ee_pos(d), env.ee_yaw(d)
-    shift = jnp.pad(offset, ((0, 0), (0, 1)))  # heights are known from the table
-    p = env.obj_pos(d)[obj] + shift[0]
-    g = goal + shift[1]
     oyaw = wrap_period(env.obj_yaw(d)[obj] - yaw, jnp.asarray(env.obj_symmetry)[obj])
+    return {"object": env.obj_pos(d)[obj] - ee, "goal": goal - ee, "yaw": jnp.stack([oyaw, dyaw])}
+
+
+def features(env, s, offset: jax.Array) -> jax.Array:
+    """`--features state`, f32[F] for one env: pose + fingers, and the current subtask's object and goal
+    relative to the gripper, each shifted by the perception error `offset` f32[2, 2] (m, x / y)."""
+    shift = jnp.pad(offset, ((0, 0), (0, 1)))  # heights are known from the table
+    q = privileged(env, s)
     pose = s.obs["state"][:6]  # x, y, z, yaw, finger_l, finger_r
-    return jnp.concatenate([pose, p - ee, g - ee, jnp.stack([oyaw, dyaw])]).astype(jnp.float32)
+    return jnp.concatenate([pose, q["object"] + shift[0], q["goal"] + shift[1], q["yaw"]]).astype(jnp.float32)
 
 
 def latch_sketch(env, s, latch: jax.Array) -> jax.Array:
-    """f32[5]: (subtask, grasp point u, v, goal star u, v in ego-image px) of the sketch drawn at the
-    current subtask's start, as the agent keeps it until it reasons again."""
+    """f32[7]: (subtask, grasp point u, v, goal star u, v in ego-image px, their heights in m) of the
+    sketch drawn at the current subtask's start, as the agent keeps it until it reasons again."""
     gt = sketch_gt.gt_arrays(env, s)
-    new = jnp.concatenate([s.info["subtask"][None].astype(jnp.float32), gt["point"], gt["star"]])
+    q = privileged(env, s)
+    z = env.ee_pos(s.data)[2] + jnp.stack([q["object"][2], q["goal"][2]])
+    new = jnp.concatenate([s.info["subtask"][None].astype(jnp.float32), gt["point"], gt["star"], z])
     return jnp.where(latch[0] == new[0], latch, new)
 
 
 def sketch_features(
-    env, s, latch: jax.Array, offset: jax.Array, integer: bool, subtask: bool = False
+    env, s, latch: jax.Array, offset: jax.Array, integer: bool, subtask: bool = False, plane=None, add=()
 ) -> jax.Array:
     """`--features sketch`, f32[F]: pose + fingers and the latched sketch's grasp point and goal star
     (px / image width), each shifted by `offset` f32[2, 2] px and, with `integer`, rounded to whole
     pixels as the reasoning text writes them. The policy must map pixels to the table itself; with
     `subtask` it is also told which subtask the sketch is for (the height a pixel lies at can depend on
-    it: a stack's second goal is one block higher than its first)."""
-    uv = latch[1:].reshape(2, 2) + offset
+    it: a stack's second goal is one block higher than its first). With `plane` (a height in m, or
+    "true": each point's own height, as a depth camera would give it) the points are given in table
+    coordinates instead: x / y where their rays through the calibrated ego camera meet that plane, so
+    the policy no longer has to learn the camera's projection. `add` names
+    `privileged` parts appended exactly (e.g. `object`: where the held block sits in the fingers, which
+    a wrist view shows and a sketch latched at the subtask's start does not)."""
+    uv = latch[1:5].reshape(2, 2) + offset
     uv = jnp.round(uv) if integer else uv
     pose = s.obs["state"][:6]
     extra = latch[:1] if subtask else latch[:0]
-    return jnp.concatenate([pose, uv.reshape(-1) / env.config.image_width, extra]).astype(jnp.float32)
+    if plane is None:
+        pts = uv.reshape(-1) / env.config.image_width
+    else:
+        z = latch[5:7, None] if plane == "true" else float(plane)
+        pts = cam.unproject_to_plane(uv, sketch_gt.ego_camera(env, s.data), z)[:, :2].reshape(-1)
+    q = privileged(env, s)
+    return jnp.concatenate([pose, pts, extra, *(q[k] for k in add)]).astype(jnp.float32)
 
 
-def make_features(env, mode: str, integer: bool, subtask: bool = False):
-    """(first latch f32[5] of a fresh state, f(s, latch, offset) -> (features, next latch)); one env."""
-    none = jnp.full((5,), -1.0)
+def make_features(env, mode: str, integer: bool, subtask: bool = False, plane=None, add=()):
+    """(first latch f32[7] of a fresh state, f(s, latch, offset) -> (features, next latch)); one env."""
+    none = jnp.full((7,), -1.0)
     if mode == "state":
         return none, lambda s, latch, off: (features(env, s, off), latch)
 
     def f(s, latch, off):
         latch = latch_sketch(env, s, latch)
-        return sketch_features(env, s, latch, off, integer, subtask), latch
+        return sketch_features(env, s, latch, off, integer, subtask, plane, add), latch
 
     return none, f
 
@@ -247,12 +270,15 @@ def main(argv=None) -> int:
     p.add_argument("--image-size", type=int, default=64, help="ego image the sketch is projected into")
     p.add_argument("--integer", action="store_true", help="sketch coordinates rounded to whole pixels")
     p.add_argument("--subtask", action="store_true", help="sketch features: add the subtask index")
+    p.add_argument("--plane", default=None, help='sketch points as table x / y at this z (m) or "true"')
+    p.add_argument("--add", default="", help="sketch features: privileged parts to append (object,goal,yaw)")
     p.add_argument("--sigma", default="0,5,10,20,40", help="perception errors: mm (state) or px (sketch)")
     p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     env = mjx_envs.make(a.task, image_width=a.image_size, image_height=a.image_size)
-    feat = make_features(env, a.features, a.integer, a.subtask)
+    add = tuple(v for v in a.add.split(",") if v)
+    feat = make_features(env, a.features, a.integer, a.subtask, a.plane, add)
     scale = 1e-3 if a.features == "state" else 1.0
     t0 = time.time()
     f, act, pose = collect(env, feat, a.episodes, a.action_noise, seed=0, chunk=a.chunk)
@@ -277,7 +303,9 @@ def main(argv=None) -> int:
             "task": a.task,
             "features": a.features
             + (" (integer px)" if a.integer and a.features == "sketch" else "")
-            + (" + subtask" if a.subtask and a.features == "sketch" else ""),
+            + (" + subtask" if a.subtask and a.features == "sketch" else "")
+            + (f" on table plane z={a.plane}" if a.plane is not None and a.features == "sketch" else "")
+            + (f" + {a.add}" if add and a.features == "sketch" else ""),
             "sigma": sigma,
             "unit": "mm" if a.features == "state" else "px",
             "success": int(ok.sum()),

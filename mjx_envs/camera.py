@@ -107,6 +107,19 @@ def project(points: jax.Array, camera: Camera) -> tuple[jax.Array, jax.Array]:
     return jnp.stack([u, v], axis=-1), depth
 
 
+def unproject_to_plane(uv: jax.Array, camera: Camera, z: float | jax.Array) -> jax.Array:
+    """Pixel coords f32[..., 2] -> world points f32[..., 3] where their rays meet the plane at height `z`:
+    the inverse of `project` for points on that plane, i.e. a sketch point read in table coordinates
+    through a calibrated camera. uv's batch axes match (or broadcast against) the camera's; rays parallel
+    to the plane give non-finite points."""
+    uv = jnp.asarray(uv, jnp.float32)
+    x, y = (uv[..., 0] - camera.cx) / camera.fx, -(uv[..., 1] - camera.cy) / camera.fy
+    d_cam = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)
+    d = jnp.einsum("...ij,...j->...i", camera.mat, d_cam)  # world direction, unit forward length
+    t = (z - camera.pos[..., 2:3]) / d[..., 2:3]
+    return camera.pos + t * d
+
+
 def ray_directions(camera: Camera) -> jax.Array:
     """f32[H, W, 3] world-space ray direction through each pixel centre, scaled to unit *forward* length.
 

@@ -8,7 +8,15 @@ import pytest
 from mujoco import mjx
 
 from mjx_envs.bench import batched_data, fallback_model
-from mjx_envs.camera import Camera, camera_from_data, intrinsics, project, project_box, ray_directions
+from mjx_envs.camera import (
+    Camera,
+    camera_from_data,
+    intrinsics,
+    project,
+    project_box,
+    ray_directions,
+    unproject_to_plane,
+)
 from mjx_envs.render import Renderer
 
 W = H = 64
@@ -80,6 +88,18 @@ def test_projected_object_centres_hit_their_geoms(scene):
             assert float(depth) > 0
             u, v = np.round(np.asarray(uv)).astype(int)
             assert seg[v, u] == g, (name, i)
+
+
+def test_unproject_to_plane_inverts_project(scene):
+    """Points on a plane project to pixels that unproject back onto the same points, one camera or a batch."""
+    cam = scene["r"].camera(_data(scene), "ego")
+    pts = jnp.asarray([[0.1, -0.2, 0.02], [-0.15, 0.1, 0.02], [0.0, 0.0, 0.02]])
+    uv, _ = project(pts, cam)
+    np.testing.assert_allclose(np.asarray(unproject_to_plane(uv, cam, 0.02)), np.asarray(pts), atol=1e-4)
+    cams = jax.vmap(lambda d: scene["r"].camera(d, "ego"))(scene["datas"])
+    uvb, _ = jax.vmap(project)(pts, cams)
+    back = unproject_to_plane(uvb, cams, 0.02)
+    np.testing.assert_allclose(np.asarray(back), np.asarray(pts), atol=1e-4)
 
 
 def test_depth_unprojects_to_pixel_centres(scene):
