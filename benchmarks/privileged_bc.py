@@ -87,7 +87,15 @@ def latch_sketch(env, s, latch: jax.Array) -> jax.Array:
 
 
 def sketch_features(
-    env, s, latch: jax.Array, offset: jax.Array, integer: bool, subtask: bool = False, plane=None, add=()
+    env,
+    s,
+    latch: jax.Array,
+    offset: jax.Array,
+    integer: bool,
+    subtask: bool = False,
+    plane=None,
+    add=(),
+    relative: bool = False,
 ) -> jax.Array:
     """`--features sketch`, f32[F]: pose + fingers and the latched sketch's grasp point and goal star
     (px / image width), each shifted by `offset` f32[2, 2] px and, with `integer`, rounded to whole
@@ -96,9 +104,10 @@ def sketch_features(
     it: a stack's second goal is one block higher than its first). With `plane` (a height in m, or
     "true": each point's own height, as a depth camera would give it) the points are given in table
     coordinates instead: x / y where their rays through the calibrated ego camera meet that plane, so
-    the policy no longer has to learn the camera's projection. `add` names
-    `privileged` parts appended exactly (e.g. `object`: where the held block sits in the fingers, which
-    a wrist view shows and a sketch latched at the subtask's start does not)."""
+    the policy no longer has to learn the camera's projection; with `relative` as well, relative to the
+    gripper (a difference of two positions the MLP need not take itself), as 3-D offsets with "true".
+    `add` names `privileged` parts appended exactly (e.g. `object`: where the held block sits in the
+    fingers, which a wrist view shows and a sketch latched at the subtask's start does not)."""
     uv = latch[1:5].reshape(2, 2) + offset
     uv = jnp.round(uv) if integer else uv
     pose = s.obs["state"][:6]
@@ -107,12 +116,15 @@ def sketch_features(
         pts = uv.reshape(-1) / env.config.image_width
     else:
         z = latch[5:7, None] if plane == "true" else float(plane)
-        pts = cam.unproject_to_plane(uv, sketch_gt.ego_camera(env, s.data), z)[:, :2].reshape(-1)
+        p3 = cam.unproject_to_plane(uv, sketch_gt.ego_camera(env, s.data), z)  # [2, 3]
+        if relative:  # the gripper's offset to each point; its height too where it is known
+            p3 = p3 - env.ee_pos(s.data)
+        pts = (p3 if relative and plane == "true" else p3[:, :2]).reshape(-1)
     q = privileged(env, s)
     return jnp.concatenate([pose, pts, extra, *(q[k] for k in add)]).astype(jnp.float32)
 
 
-def make_features(env, mode: str, integer: bool, subtask: bool = False, plane=None, add=()):
+def make_features(env, mode: str, integer: bool, subtask=False, plane=None, add=(), relative=False):
     """(first latch f32[7] of a fresh state, f(s, latch, offset) -> (features, next latch)); one env."""
     none = jnp.full((7,), -1.0)
     if mode == "state":
@@ -120,7 +132,7 @@ def make_features(env, mode: str, integer: bool, subtask: bool = False, plane=No
 
     def f(s, latch, off):
         latch = latch_sketch(env, s, latch)
-        return sketch_features(env, s, latch, off, integer, subtask, plane, add), latch
+        return sketch_features(env, s, latch, off, integer, subtask, plane, add, relative), latch
 
     return none, f
 
@@ -271,6 +283,7 @@ def main(argv=None) -> int:
     p.add_argument("--integer", action="store_true", help="sketch coordinates rounded to whole pixels")
     p.add_argument("--subtask", action="store_true", help="sketch features: add the subtask index")
     p.add_argument("--plane", default=None, help='sketch points as table x / y at this z (m) or "true"')
+    p.add_argument("--relative", action="store_true", help="--plane points relative to the gripper")
     p.add_argument("--add", default="", help="sketch features: privileged parts to append (object,goal,yaw)")
     p.add_argument("--sigma", default="0,5,10,20,40", help="perception errors: mm (state) or px (sketch)")
     p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
@@ -278,7 +291,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     env = mjx_envs.make(a.task, image_width=a.image_size, image_height=a.image_size)
     add = tuple(v for v in a.add.split(",") if v)
-    feat = make_features(env, a.features, a.integer, a.subtask, a.plane, add)
+    feat = make_features(env, a.features, a.integer, a.subtask, a.plane, add, a.relative)
     scale = 1e-3 if a.features == "state" else 1.0
     t0 = time.time()
     f, act, pose = collect(env, feat, a.episodes, a.action_noise, seed=0, chunk=a.chunk)
@@ -305,6 +318,7 @@ def main(argv=None) -> int:
             + (" (integer px)" if a.integer and a.features == "sketch" else "")
             + (" + subtask" if a.subtask and a.features == "sketch" else "")
             + (f" on table plane z={a.plane}" if a.plane is not None and a.features == "sketch" else "")
+            + (" relative to the gripper" if a.relative and a.plane is not None else "")
             + (f" + {a.add}" if add and a.features == "sketch" else ""),
             "sigma": sigma,
             "unit": "mm" if a.features == "state" else "px",
