@@ -29,9 +29,13 @@ connection has a request in the batch) for up to `max_batch - 1` more, and serve
 batched `SketchAgent.act_chunk` over those sessions' memories. A batch holds one request per session,
 all with base images, wrist images and states of one shape (others wait for a later batch). Model calls
 are padded with dummy rows up to a power of two (or `max_batch`): `warmup` compiles each of these sizes.
-A failed call fails every request in its batch (each session starts a new episode); a bad request fails
-alone (a malformed one before it is queued, an image-size change within an episode when its batch is
-served).
+With `reasoning_wait_ms`, that call only acts (`SketchAgent.act_chunk_or_defer`): the requests whose
+gate says reason are set aside, untouched, and served together by a later call once the oldest has waited
+that long, `max_batch` of them wait, or every connection's request is among them; meanwhile new requests
+are served as they come. Why: a batch of 8 with one reasoning request costs the whole decode for all 8
+(benchmarks/RESULTS.md, issue 15). A failed call fails every request in its batch (each session starts
+a new episode); a bad request fails alone (a malformed one before it is queued, an image-size change
+within an episode when its batch is served).
 
 Reproducibility: session k's episode e samples from key fold_in(fold_in(key(seed), k), e), and its key
 stream advances only on the model calls that sample for it, so a session draws the same keys whether its
