@@ -2,12 +2,10 @@
 request at a time and batching requests of several connections into one model call.
 
     python benchmarks/serve_bench.py [--variant tiny] [--policy DIR] [--clients 8] [--requests 200]
-        [--max-batch 8] [--batch-wait-ms 5] [--reasoning-wait-ms 20,60] [--max-reasoning-tokens 16]
-        [--skip-robustness]
+        [--max-batch 8] [--batch-wait-ms 5] [--max-reasoning-tokens 16] [--skip-robustness]
 
-Starts the servers as subprocesses at once (they compile side by side; the loads then run one after the
-other), with `--max-batch 1`, with `--max-batch N`, and with `--max-batch N --reasoning-wait-ms W` for each
-W given (reasoning requests set aside and served together, `ServerConfig.reasoning_wait_ms`; random weights
+Starts two servers as subprocesses at once (they compile side by side; the loads then run one after the
+other), with `--max-batch 1` and with `--max-batch N` (random weights
 of `--variant` unless --policy is given; the server runs on CPU unless $JAX_PLATFORMS says otherwise:
 `JAX_PLATFORMS=cuda python benchmarks/serve_bench.py --variant small` on a GPU), and on each
   1. robustness (the batching server only): sends malformed msgpack, a text frame, a non-map, missing
@@ -18,7 +16,7 @@ of `--variant` unless --policy is given; the server runs on CPU unless $JAX_PLAT
   2. load: `--clients` concurrent connections (threads) x `--requests` requests each with 64 px
      observations (the same requests for both servers); counts failures and measures requests/s,
      p50 / p90 / p99 / max latency, the mean batch size and the server's own infer / queue times.
-Prints one table of the loads and the throughput ratios (each server / one at a time). Exits non-zero if any
+Prints one table of both loads and the throughput ratio (batched / one at a time). Exits non-zero if any
 robustness case or any load request fails.
 """
 
@@ -238,13 +236,13 @@ def load(port: int, clients: int, requests: int) -> dict:
 
 
 def table(results: list[dict]) -> str:
-    """The loads as a markdown table, then each one's throughput ratio to the first (one at a time)."""
-    head = "| server | requests | failures | req/s | p50 ms | p90 ms | p99 ms | max ms | mean batch |"
+    """The loads as a markdown table, then the throughput ratio of the last to the first."""
+    head = "| max_batch | requests | failures | req/s | p50 ms | p90 ms | p99 ms | max ms | mean batch |"
     head += " server infer p50 ms | queue p50 ms |"
     lines = [head, "|" + "---|" * head.count(" |")]
     for r in results:
         lat = r["latency_ms"]
-        cells = [r["server"], r["requests"], r["failures"], f"{r['requests_per_s']:.1f}"]
+        cells = [r["max_batch"], r["requests"], r["failures"], f"{r['requests_per_s']:.1f}"]
         cells += [f"{lat[q]:.1f}" for q in ("p50", "p90", "p99", "max")]
         cells += [
             f"{r['mean_batch_size']:.2f}",
@@ -252,10 +250,10 @@ def table(results: list[dict]) -> str:
             f"{r['server_queue_ms_p50']:.1f}",
         ]
         lines.append("| " + " | ".join(map(str, cells)) + " |")
-    lines.append("")
-    for r in results[1:]:
-        ratio = r["requests_per_s"] / results[0]["requests_per_s"]
-        lines.append(f"throughput ratio ({r['server']} / {results[0]['server']}): {ratio:.2f}x")
+    ratio = results[-1]["requests_per_s"] / results[0]["requests_per_s"]
+    lines.append(
+        f"\nthroughput ratio (max_batch {results[-1]['max_batch']} / {results[0]['max_batch']}): {ratio:.2f}x"
+    )
     return "\n".join(lines)
 
 
@@ -267,9 +265,6 @@ def main() -> int:
     p.add_argument("--requests", type=int, default=200, help="per client")
     p.add_argument("--max-batch", type=int, default=8, help="of the batching server")
     p.add_argument("--batch-wait-ms", type=float, default=5.0, help="of the batching server")
-    p.add_argument(
-        "--reasoning-wait-ms", default="", help="comma list: one more batching server per value, deferring"
-    )
     p.add_argument("--max-reasoning-tokens", type=int, default=16)
     p.add_argument("--skip-robustness", action="store_true")
     args = p.parse_args()
@@ -279,25 +274,22 @@ def main() -> int:
         server_args = ["--policy", policy, "--max-frame-mb", str(LIMIT_MB), "--action-dim", "5"]
         server_args += ["--max-reasoning-tokens", str(args.max_reasoning_tokens)]
         server_args += ["--batch-wait-ms", str(args.batch_wait_ms)]
-        # the servers compile at once; the loads run one after the other once all listen
+        # both servers compile at once; the loads run one after the other once both listen
         t = time.perf_counter()
-        n = str(args.max_batch)
-        kinds = {"one": ["--max-batch", "1"], f"batched {n}": ["--max-batch", n]}
-        for w in (v for v in args.reasoning_wait_ms.split(",") if v):
-            kinds[f"batched {n}, reasoning wait {w} ms"] = ["--max-batch", n, "--reasoning-wait-ms", w]
-        servers = {k: launch_server([*server_args, *a]) for k, a in kinds.items()}
+        sizes = sorted({1, args.max_batch})
+        servers = {n: launch_server([*server_args, "--max-batch", str(n)]) for n in sizes}
         try:
-            ports = {k: wait_listening(*servers[k]) for k in kinds}
+            ports = {n: wait_listening(*servers[n]) for n in sizes}
             cpu = platform.processor() or platform.machine()
             up = time.perf_counter() - t
-            print(f"servers ({', '.join(kinds)}) up in {up:.1f} s ({cpu}, {os.cpu_count()} cores)")
-            for i, (kind, a) in enumerate(kinds.items()):
-                port, proc = ports[kind], servers[kind][0]
-                if i == 1 and not args.skip_robustness:
+            print(f"servers (max_batch {sizes}) up in {up:.1f} s ({cpu}, {os.cpu_count()} cores)")
+            for max_batch in sizes:
+                port, proc = ports[max_batch], servers[max_batch][0]
+                if max_batch == args.max_batch and not args.skip_robustness:
                     robust = robustness(port)
                     print(f"\nrobustness: {'PASS' if robust else 'FAIL'}")
                     ok &= robust
-                result = load(port, args.clients, args.requests) | {"server": kind, "max_batch": int(a[1])}
+                result = load(port, args.clients, args.requests) | {"max_batch": max_batch}
                 print("\nload:", json.dumps(result, indent=1))
                 ok &= result["failures"] == 0 and proc.poll() is None
                 results.append(result)

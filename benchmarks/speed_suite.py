@@ -59,7 +59,6 @@ SIZES = (
     ("agent_iters", 3, 2),
     ("serve_variant", "small", "tiny"),
     ("serve_requests", 100, 5),
-    ("serve_reasoning_wait_ms", "20,60", "20"),
     ("envs", "1024,4096,16384", "8,16"),
     ("steps", 10, 5),
     ("chunk", 1024, 8),
@@ -104,7 +103,7 @@ def commands(s: dict, args: argparse.Namespace) -> dict[str, tuple[list[str], di
             [
                 "benchmarks/serve_bench.py",
                 *("--variant", s["serve_variant"], "--clients", "8", "--requests", str(s["serve_requests"])),
-                *("--reasoning-wait-ms", s["serve_reasoning_wait_ms"], "--skip-robustness"),
+                "--skip-robustness",
             ],
             {},
         ),
@@ -241,15 +240,14 @@ def parse_mjx(text: str) -> dict:
 
 
 def parse_serve(text: str) -> dict:
-    """The `load: {...}` JSON blocks the serve bench prints, one per server, keyed by its name ("one",
-    "batched 8", "batched 8, reasoning wait 20 ms", ...)."""
+    """The `load: {...}` JSON blocks the serve bench prints, one per server, keyed by max_batch."""
     loads, dec = {}, json.JSONDecoder()
     for m in re.finditer(r"^load: ", text, re.M):
         try:
             obj, _ = dec.raw_decode(text, m.end())
         except json.JSONDecodeError:
             continue
-        loads[obj["server"]] = obj
+        loads[int(obj["max_batch"])] = obj
     return dict(loads=loads, passed=bool(re.search(r"^PASS$", text, re.M)))
 
 
@@ -386,16 +384,9 @@ def rows_mjx(p: dict, run: dict, s: dict) -> list[dict]:
 
 
 def rows_serve(p: dict, run: dict, s: dict) -> list[dict]:
-    """The batching server with the highest throughput (deferring reasoning or not) against one at a
-    time; the note names it and the plain batching server's ratio."""
-    loads = dict(p["loads"])
-    one = loads.pop("one", None)
-    batched = max(loads.values(), key=lambda r: r["requests_per_s"], default=None)
+    one, batched = p["loads"].get(1), p["loads"].get(8)
     head = f"policy server, {s['serve_variant']}, 8 clients x {s['serve_requests']} requests"
     note = "" if p["passed"] or run["timed_out"] else "the bench reported FAIL (a failed request)"
-    if batched is not None and one is not None:
-        others = [f"{k}: {r['requests_per_s'] / one['requests_per_s']:.2f}x" for k, r in loads.items()]
-        note = "; ".join([f"best: {batched['server']}", *others, *([note] if note else [])])
     if one is None or batched is None:
         return [
             _row(f"{head}: batched / one-at-a-time throughput", None, "", ">= 4x", None, run),

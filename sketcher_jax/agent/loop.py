@@ -236,36 +236,6 @@ class SketchAgent:
             m.queue = m.queue[:0]
         return out
 
-    def act_chunk_or_defer(
-        self,
-        base: np.ndarray,
-        wrist: np.ndarray,
-        state: np.ndarray,
-        extras: Sequence[Mapping[str, Any]] | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """`act_chunk` for the envs whose gate says act, in one decision; the envs whose gate says reason
-        are deferred: their memory, counters and keys are left as they were, so that a later `act_chunk`
-        (e.g. batched with other deferred envs, which is what lets a server answer action requests
-        without waiting for a decode) serves them exactly as if they had not been seen. Returns (chunk
-        f32[B, n, action_dim], zeros on deferred rows; deferred bool[B])."""
-        base, wrist, state = self._check_inputs(base, wrist, state)
-        before = {k: v.copy() for k, v in self.counts.items()}
-        modes = [m.mode for m in self.memory]
-        for m in self.memory:
-            m.streak, m.queue = 0, None
-        acting = self._decide(base, wrist, state, np.ones(len(self.memory), bool), extras, reason=False)
-        deferred = ~acting
-        for k, v in self.counts.items():  # a deferred env decides again when it is served
-            v[deferred] = before[k][deferred]
-        out = np.zeros((len(self.memory), self._chunk_len, self.action_dim), np.float32)
-        for i, m in enumerate(self.memory):
-            if deferred[i]:
-                m.mode = modes[i]
-            else:
-                out[i], m.hold = m.queue, max(m.hold - self._chunk_len, 0)
-            m.queue = None if deferred[i] else m.queue[:0]
-        return out, deferred
-
     @property
     def _chunk_len(self) -> int:
         return self.config.replan_every or self.policy.horizon
@@ -273,7 +243,9 @@ class SketchAgent:
     def _fill(self, base, wrist, state, extras, *, fresh: bool, steps: int = 1):
         """Every env decides (batched) until it acts; then each has queued actions. `fresh` drops the
         queues first; `steps` control steps are covered (a fallback's hold counts down by them)."""
-        base, wrist, state = self._check_inputs(base, wrist, state)
+        if len(base) != len(self.memory):
+            raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
+        base, wrist, state = np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
         need = np.ones(len(self.memory), bool)
         for m in self.memory:
             m.streak = 0
@@ -284,11 +256,6 @@ class SketchAgent:
         for m in self.memory:
             m.hold = max(m.hold - steps, 0)
         return base, wrist, state
-
-    def _check_inputs(self, base, wrist, state):
-        if len(base) != len(self.memory):
-            raise ValueError(f"got {len(base)} observations for {len(self.memory)} envs; call reset first")
-        return np.asarray(base), np.asarray(wrist), np.asarray(state, np.float32)
 
     def _batch(self, base, wrist, state):
         p, H, W = self.policy, base.shape[1], base.shape[2]
@@ -302,10 +269,9 @@ class SketchAgent:
             prompts.append(p.prompt(m.instruction, m.history, m.subtask))
         return p.batch(base, wrist, np.stack(refs), np.array(valid), sketches, prompts, state)
 
-    def _decide(self, base, wrist, state, need, extras, reason: bool = True) -> np.ndarray:
+    def _decide(self, base, wrist, state, need, extras) -> np.ndarray:
         """One batched decision for the rows in `need`; returns the rows that act (and have actions: a
-        new chunk where the old one is used up or the env has just reasoned). Without `reason` the
-        rows whose gate says reason are only counted, not reasoned for."""
+        new chunk where the old one is used up or the env has just reasoned)."""
         p, cfg, cnt = self.policy, self.config, self.counts
         t0 = time.perf_counter()
         size = self._call_size
@@ -337,7 +303,7 @@ class SketchAgent:
             for i in np.flatnonzero(renew):
                 self.memory[i].queue = actions[i, :n]
             cnt["action_chunks"] += renew
-        if reason and reasoning.any():
+        if reasoning.any():
             self._reason(cache, logits, reasoning, base, wrist, state, extras)
         return acting
 

@@ -76,13 +76,6 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=5.0,
         help="how long a request waits for others to join its model call (default 5)",
     )
-    p.add_argument(
-        "--reasoning-wait-ms",
-        type=float,
-        default=None,
-        help="set requests whose gate says reason aside, to be served together within this many ms, "
-        "so that action requests do not wait for a decode (default: off)",
-    )
     p.add_argument("--editor", action="store_true", help="serve the live sketch editor at /editor")
     p.add_argument(
         "--approve-after",
@@ -123,7 +116,6 @@ def main(argv=None) -> int:
             warmup=not args.no_warmup,
             max_batch=args.max_batch,
             batch_wait_ms=args.batch_wait_ms,
-            reasoning_wait_ms=args.reasoning_wait_ms,
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

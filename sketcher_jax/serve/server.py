@@ -29,13 +29,9 @@ connection has a request in the batch) for up to `max_batch - 1` more, and serve
 batched `SketchAgent.act_chunk` over those sessions' memories. A batch holds one request per session,
 all with base images, wrist images and states of one shape (others wait for a later batch). Model calls
 are padded with dummy rows up to a power of two (or `max_batch`): `warmup` compiles each of these sizes.
-With `reasoning_wait_ms`, that call only acts (`SketchAgent.act_chunk_or_defer`): the requests whose
-gate says reason are set aside, untouched, and served together by a later call once the oldest has waited
-that long, `max_batch` of them wait, or every connection's request is among them; meanwhile new requests
-are served as they come. Why: a batch of 8 with one reasoning request costs the whole decode for all 8
-(benchmarks/RESULTS.md, issue 15). A failed call fails every request in its batch (each session starts
-a new episode); a bad request fails alone (a malformed one before it is queued, an image-size change
-within an episode when its batch is served).
+A failed call fails every request in its batch (each session starts a new episode); a bad request fails
+alone (a malformed one before it is queued, an image-size change within an episode when its batch is
+served).
 
 Reproducibility: session k's episode e samples from key fold_in(fold_in(key(seed), k), e), and its key
 stream advances only on the model calls that sample for it, so a session draws the same keys whether its
@@ -119,10 +115,6 @@ class ServerConfig:
       warmup: compile the model calls (every padded batch size) before listening.
       max_batch: most requests (of different connections) served by one model call; 1: one at a time.
       batch_wait_ms: how long a queued request waits for others to join its batch.
-      reasoning_wait_ms: None: a batch's action requests wait for its reasoning requests' decode. A
-        number: requests whose gate says reason are set aside and served together by a later call, so
-        that action requests are answered without waiting for a decode; each waits at most this long
-        after it was queued (less once `max_batch` of them wait or every connection's request does).
     """
 
     host: str = "127.0.0.1"
@@ -138,17 +130,13 @@ class ServerConfig:
     warmup: bool = True
     max_batch: int = 8
     batch_wait_ms: float = 5.0
-    reasoning_wait_ms: float | None = None
 
     def __post_init__(self):
         if isinstance(self.max_batch, bool) or not isinstance(self.max_batch, int) or self.max_batch < 1:
             raise ValueError(f"max_batch must be an integer >= 1 (1: no batching), got {self.max_batch!r}")
-        for name in ("batch_wait_ms", "reasoning_wait_ms"):
-            wait = getattr(self, name)
-            if name == "reasoning_wait_ms" and wait is None:
-                continue
-            if isinstance(wait, bool) or not isinstance(wait, int | float) or not 0 <= wait < math.inf:
-                raise ValueError(f"{name} must be a finite number >= 0, got {wait!r}")
+        wait = self.batch_wait_ms
+        if isinstance(wait, bool) or not isinstance(wait, int | float) or not 0 <= wait < math.inf:
+            raise ValueError(f"batch_wait_ms must be a finite number >= 0, got {self.batch_wait_ms!r}")
         if not 0 < self.max_frame_bytes <= self.hard_frame_bytes:
             raise ValueError(
                 "need 0 < max_frame_bytes <= hard_frame_bytes, got "
@@ -191,7 +179,6 @@ class Pending:
     x: dict[str, Any]
     queued: float  # time.perf_counter() when it was queued
     reply: concurrent.futures.Future = dataclasses.field(default_factory=concurrent.futures.Future)
-    deferred: bool = False  # its gate said reason in a call that served actions only (reasoning_wait_ms)
 
     @property
     def shapes(self) -> tuple:
@@ -345,13 +332,9 @@ class PolicyServer(BackgroundServer):
                 "in its pixels): keep the size, or start a new episode with the reset key"
             )
 
-    def infer(
-        self, requests: Sequence[tuple[Session, dict[str, Any]]], defer: bool = False
-    ) -> list[dict[str, Any] | None]:
+    def infer(self, requests: Sequence[tuple[Session, dict[str, Any]]]) -> list[dict[str, Any]]:
         """One fresh decision and chunk for each (session, parsed request), all in one batched agent
-        call; the sessions are distinct, `begin` has run for each and their arrays have one shape.
-        With `defer`, a request whose gate says reason gets None and its session is left as it was
-        (`SketchAgent.act_chunk_or_defer`): a later call serves it."""
+        call; the sessions are distinct, `begin` has run for each and their arrays have one shape."""
         sessions = [s for s, _ in requests]
         agent = SketchAgent(
             self.policy,
@@ -363,21 +346,14 @@ class PolicyServer(BackgroundServer):
         counts = {k: np.array([s.counts[k] for s in sessions]) for k in COUNTERS}
         agent.resume([s.memory for s in sessions], counts, jnp.stack([s.rng for s in sessions]))
         inputs = {k: np.stack([x[k] for _, x in requests]) for k in ("base", "wrist", "state")}
-        deferred = np.zeros(len(sessions), bool)
         try:
-            if defer:
-                chunk, deferred = agent.act_chunk_or_defer(inputs["base"], inputs["wrist"], inputs["state"])
-            else:
-                chunk = agent.act_chunk(inputs["base"], inputs["wrist"], inputs["state"])
+            chunk = agent.act_chunk(inputs["base"], inputs["wrist"], inputs["state"])
         except Exception:
             for s in sessions:
                 s.memory = None  # may be half updated: the next request starts a new episode
             raise
         outs = []
         for i, s in enumerate(sessions):
-            if deferred[i]:
-                outs.append(None)
-                continue
             done = {k: int(agent.counts[k][i]) - s.counts[k] for k in REQUEST_COUNTERS}
             s.counts, s.rng, m = {k: int(agent.counts[k][i]) for k in COUNTERS}, agent.rng[i], s.memory
             outs.append(
@@ -395,16 +371,10 @@ class PolicyServer(BackgroundServer):
             s.step += 1
         return outs
 
-    def _next_batch(
-        self, held: list[Pending], waiting: int = 0, timeout: float | None = None
-    ) -> tuple[list[Pending], list[Pending]] | None:
+    def _next_batch(self, held: list[Pending]) -> tuple[list[Pending], list[Pending]] | None:
         """The next batch and the requests held for a later one (`held` first, then the queue); None
-        once `stop()` was called. `waiting` requests are set aside (their sessions send nothing now);
-        with `timeout` (s) and an empty queue, an empty batch comes back after that long."""
-        try:
-            first = held.pop(0) if held else self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return [], held
+        once `stop()` was called."""
+        first = held.pop(0) if held else self._queue.get()
         if first is None:
             return None
         cfg, batch, later = self.config, [first], []
@@ -417,7 +387,7 @@ class PolicyServer(BackgroundServer):
         for r in held:
             add(r)
         # Each session has one request in flight at most: once every session's is here, none can join.
-        while len(batch) < cfg.max_batch and len(batch) + len(later) + waiting < len(self._sessions):
+        while len(batch) < cfg.max_batch and len(batch) + len(later) < len(self._sessions):
             try:
                 r = self._queue.get(timeout=max(deadline - time.perf_counter(), 0))
             except queue.Empty:
@@ -428,15 +398,11 @@ class PolicyServer(BackgroundServer):
             add(r)
         return batch, later
 
-    def _serve(self, batch: list[Pending], defer: bool = False) -> list[Pending]:
-        """Serves one batch: every request's future gets its reply or its error, except, with `defer`,
-        those whose gate says reason: they come back, to be served by a later call."""
+    def _serve(self, batch: list[Pending]) -> None:
+        """Serves one batch: every request's future gets its reply or its error."""
         t = time.perf_counter()
         ready = []
         for r in batch:
-            if r.deferred:  # running, and its episode begun, since the call that set it aside
-                ready.append(r)
-                continue
             if not r.reply.set_running_or_notify_cancel():
                 continue  # its handler is gone
             try:
@@ -445,62 +411,27 @@ class PolicyServer(BackgroundServer):
             except ProtocolError as e:
                 r.reply.set_exception(e)
         if not ready:
-            return []
+            return
         try:
-            outs = self.infer([(r.session, r.x) for r in ready], defer=defer)
+            outs = self.infer([(r.session, r.x) for r in ready])
         except Exception as e:  # a bug or a model failure: every request of the batch gets the error
             log.exception("sessions %s: inference failed", [r.session.id for r in ready])
             error = InferenceError(f"inference failed: {type(e).__name__}: {e}\n{traceback.format_exc()}")
             for r in ready:
                 r.reply.set_exception(error)
-            return []
+            return
         infer_ms = (time.perf_counter() - t) * 1e3
-        later = []
         for r, out in zip(ready, outs, strict=True):
-            if out is None:
-                r.deferred = True
-                later.append(r)
-                continue
-            timing = {"infer_ms": infer_ms, "queue_ms": (t - r.queued) * 1e3, "batch_size": len(ready)}
-            out["server_timing"] = timing | {"deferred": r.deferred}
+            queue_ms = (t - r.queued) * 1e3
+            out["server_timing"] = {"infer_ms": infer_ms, "queue_ms": queue_ms, "batch_size": len(ready)}
             r.reply.set_result(out)
-        return later
 
     def _work(self) -> None:
-        """The inference thread: serves batches until `stop()` (what was queued before it included).
-        With `reasoning_wait_ms`, new requests are served in calls that only act, and the requests
-        those calls set aside are served together once they are due (`_due`)."""
+        """The inference thread: serves batches until `stop()` (what was queued before it included)."""
         held: list[Pending] = []
-        aside: list[Pending] = []  # deferred requests, oldest first
-        wait = self.config.reasoning_wait_ms
-        while True:
-            if aside and self._due(aside, wait):
-                batch, aside = self._take(aside)
-                self._serve(batch)
-                continue
-            timeout = None if not aside else max(aside[0].queued + wait / 1e3 - time.perf_counter(), 0)
-            got = self._next_batch(held, len(aside), timeout)
-            if got is None:
-                break
+        while (got := self._next_batch(held)) is not None:
             batch, held = got
-            aside += self._serve(batch, defer=wait is not None)
-        while aside:  # stopping: serve what was set aside as well
-            batch, aside = self._take(aside)
             self._serve(batch)
-
-    def _take(self, aside: list[Pending]) -> tuple[list[Pending], list[Pending]]:
-        """A batch of set-aside requests (the oldest and up to `max_batch` - 1 of its shapes) and the rest."""
-        batch = [r for r in aside if r.shapes == aside[0].shapes][: self.config.max_batch]
-        return batch, [r for r in aside if all(r is not b for b in batch)]
-
-    def _due(self, aside: list[Pending], wait_ms: float) -> bool:
-        """Whether the set-aside requests are served now: the oldest has waited `wait_ms`, a full batch
-        waits, or no other connection can send a request to act on meanwhile."""
-        return (
-            len(aside) >= self.config.max_batch
-            or len(aside) >= len(self._sessions)
-            or time.perf_counter() >= aside[0].queued + wait_ms / 1e3
-        )
 
     def warmup(self) -> float:
         """Compiles decide / reason / act / draw (one key per row) for every padded batch size, the sizes in

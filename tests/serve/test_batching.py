@@ -99,36 +99,6 @@ class RecordingEditor:
         self.calls.append((env, observation["session"], observation["instruction"]))
 
 
-def script(policy, monkeypatch, sketches: dict[str, Sketch], act: tuple[str, ...] = ()) -> dict[str, int]:
-    """Scripts the policy by prompt: a row whose prompt is in `act` gets the gate <BOA>, the others keep
-    the network's (which says <BOR> on these observations) and reason "<prompt> part <n>" with
-    `sketches[prompt]`; returns the count of reasonings made per prompt."""
-    tok, made, rows = policy.tokenizer, dict.fromkeys(sketches, 0), []
-    decide, cfg = policy.decide, policy.model.config
-
-    def scripted_decide(params, batch, force):
-        rows[:] = [tok.decode(t) for t in np.asarray(batch["tokens"])]
-        cache, logits, gate, state = decide(params, batch, force)
-        acts = np.array([any(p in r for p in act) for r in rows])
-        return cache, logits, np.where(acts, cfg.boa_id, np.asarray(gate)), state
-
-    def scripted_reason(params, cache, logits, rng, active, temperature):
-        texts = {}
-        for i in np.flatnonzero(active):
-            prompt = next(p for p in sketches if p in rows[i])
-            made[prompt] += 1
-            text = format_reasoning("I see it.", f"{prompt} part {made[prompt]}", "left", sketches[prompt])
-            texts[i] = [*tok.encode(text), tok.eor_id]
-        tokens = np.full((len(active), max(map(len, texts.values()))), tok.pad_id, np.int32)
-        for i, ids in texts.items():
-            tokens[i, : len(ids)] = ids
-        return tokens, np.array([len(texts.get(i, ())) for i in range(len(active))], np.int32)
-
-    monkeypatch.setattr(policy, "decide", scripted_decide)
-    monkeypatch.setattr(policy, "reason", scripted_reason)
-    return made
-
-
 def test_sessions_keep_their_own_memory_in_shared_calls(policy, monkeypatch):
     """Two sessions with different prompts reason in the same calls (the reasoning text is scripted per
     prompt, the network's gate says <BOR>): each gets its own subtask, sketch, history and step; a reset
@@ -137,7 +107,27 @@ def test_sessions_keep_their_own_memory_in_shared_calls(policy, monkeypatch):
     sketches = dict(
         zip(prompts, (Sketch(boxes=((10, 10, 30, 30),)), Sketch(points=((12, 50),))), strict=True)
     )
-    script(policy, monkeypatch, sketches)
+    tok, made, rows = policy.tokenizer, dict.fromkeys(prompts, 0), []
+    decide = policy.decide
+
+    def recording_decide(params, batch, force):
+        rows[:] = [tok.decode(t) for t in np.asarray(batch["tokens"])]
+        return decide(params, batch, force)
+
+    def scripted_reason(params, cache, logits, rng, active, temperature):
+        texts = {}
+        for i in np.flatnonzero(active):
+            prompt = next(p for p in prompts if p in rows[i])
+            made[prompt] += 1
+            text = format_reasoning("I see it.", f"{prompt} part {made[prompt]}", "left", sketches[prompt])
+            texts[i] = [*tok.encode(text), tok.eor_id]
+        tokens = np.full((len(active), max(map(len, texts.values()))), tok.pad_id, np.int32)
+        for i, ids in texts.items():
+            tokens[i, : len(ids)] = ids
+        return tokens, np.array([len(texts.get(i, ())) for i in range(len(active))], np.int32)
+
+    monkeypatch.setattr(policy, "decide", recording_decide)
+    monkeypatch.setattr(policy, "reason", scripted_reason)
     editor = RecordingEditor()
     one_reasoning = AgentConfig(max_reasoning_per_step=1)
     with serving(policy, editor, agent=one_reasoning) as srv, clients(srv, 2) as conns:
@@ -155,30 +145,6 @@ def test_sessions_keep_their_own_memory_in_shared_calls(policy, monkeypatch):
         [(0, f"{a} part 3", []), (2, f"{b} part 3", [f"{b} part 1", f"{b} part 2"])],  # a was reset
     ]
     assert sorted(set(editor.calls)) == [(0, 0, a), (0, 1, b)] and len(editor.calls) == 6
-
-
-def test_deferred_reasoning_answers_the_actions_first_with_the_same_replies(policy, monkeypatch):
-    """With `reasoning_wait_ms`, a burst whose gate says act for two sessions and reason for two is served
-    by a call that only acts (the two action replies) and then one call for the two that reason, which
-    wait for it at most that long: every reply, counters included, is the one the plain batching server
-    gives, and the deferred ones say so in their timing."""
-    prompts = ("act on the red block", "act on the cup", "stack the red block", "put the cup on the plate")
-    sketches = {p: Sketch(points=((12 + 9 * i, 50),)) for i, p in enumerate(prompts)}
-    one, got = AgentConfig(max_reasoning_per_step=1), {}  # one reasoning, then act
-    for wait in (None, 50.0):
-        with monkeypatch.context() as m:  # each server's script counts its reasonings from 1
-            script(policy, m, sketches, act=prompts[:2])
-            with serving(policy, agent=one, reasoning_wait_ms=wait) as srv, clients(srv, 4) as conns:
-                got[wait] = [burst(conns, [obs(t, prompt=p) for p in prompts]) for t in range(2)]
-    for plain, deferring in zip(got[None], got[50.0], strict=True):
-        assert [r["mode"] for r in deferring] == ["action", "action", "reasoning", "reasoning"]
-        assert [r["server_timing"]["deferred"] for r in deferring] == [False, False, True, True]
-        assert [r["server_timing"]["batch_size"] for r in deferring] == [4, 4, 2, 2]
-        assert [r["server_timing"]["deferred"] for r in plain] == [False] * 4
-        for a, b in zip(plain, deferring, strict=True):
-            np.testing.assert_allclose(b["actions"], a["actions"], rtol=1e-4, atol=1e-5)
-            for key in ("mode", "subtask", "sketch", "reasoning", "history", "episode_step", "counts"):
-                assert b[key] == a[key], key
 
 
 def test_a_bad_request_in_a_burst_fails_alone(server):
@@ -227,7 +193,6 @@ def test_requests_of_another_shape_wait_for_their_own_batch(server):
         ({"batch_wait_ms": float("nan")}, "batch_wait_ms must be a finite number >= 0"),
         ({"batch_wait_ms": float("inf")}, "batch_wait_ms must be a finite number >= 0"),
         ({"batch_wait_ms": "5"}, "batch_wait_ms must be a finite number >= 0"),
-        ({"reasoning_wait_ms": -1.0}, "reasoning_wait_ms must be a finite number >= 0"),
     ],
 )
 def test_batching_config_errors(changes, match):
