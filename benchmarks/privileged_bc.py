@@ -289,8 +289,17 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=16, help="envs per compiled batch (CPU: keep <= 32)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    env = mjx_envs.make(a.task, image_width=a.image_size, image_height=a.image_size)
     add = tuple(v for v in a.add.split(",") if v)
+    if unknown := set(add) - {"object", "goal", "yaw"}:
+        p.error(f"--add takes object, goal, yaw; got {sorted(unknown)}")
+    if a.plane is not None and a.plane != "true":
+        try:
+            a.plane = float(a.plane)
+        except ValueError:
+            p.error(f'--plane takes a height in m or "true", got {a.plane!r}')
+    if a.relative and a.plane is None:
+        p.error("--relative needs --plane (it makes the plane's points relative to the gripper)")
+    env = mjx_envs.make(a.task, image_width=a.image_size, image_height=a.image_size)
     feat = make_features(env, a.features, a.integer, a.subtask, a.plane, add, a.relative)
     scale = 1e-3 if a.features == "state" else 1.0
     t0 = time.time()
