@@ -107,31 +107,29 @@ def project(points: jax.Array, camera: Camera) -> tuple[jax.Array, jax.Array]:
     return jnp.stack([u, v], axis=-1), depth
 
 
+def pixel_rays(uv: jax.Array, camera: Camera) -> jax.Array:
+    """World-space ray directions f32[..., 3] through pixel coords uv f32[..., 2] (batch axes matching or
+    broadcasting against the camera's), scaled to unit *forward* length: mat @ ((u - cx) / fx,
+    -(v - cy) / fy, -1), not normalised, so a hit at ray parameter t has forward depth exactly t."""
+    uv = jnp.asarray(uv, jnp.float32)
+    x, y = (uv[..., 0] - camera.cx) / camera.fx, -(uv[..., 1] - camera.cy) / camera.fy
+    return jnp.einsum("...ij,...j->...i", camera.mat, jnp.stack([x, y, -jnp.ones_like(x)], axis=-1))
+
+
 def unproject_to_plane(uv: jax.Array, camera: Camera, z: float | jax.Array) -> jax.Array:
     """Pixel coords f32[..., 2] -> world points f32[..., 3] where their rays meet the plane at height `z`:
     the inverse of `project` for points on that plane, i.e. a sketch point read in table coordinates
-    through a calibrated camera. uv's batch axes match (or broadcast against) the camera's; rays parallel
-    to the plane give non-finite points."""
-    uv = jnp.asarray(uv, jnp.float32)
-    x, y = (uv[..., 0] - camera.cx) / camera.fx, -(uv[..., 1] - camera.cy) / camera.fy
-    d_cam = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)
-    d = jnp.einsum("...ij,...j->...i", camera.mat, d_cam)  # world direction, unit forward length
+    through a calibrated camera. Rays parallel to the plane give non-finite points."""
+    d = pixel_rays(uv, camera)
     t = (z - camera.pos[..., 2:3]) / d[..., 2:3]
     return camera.pos + t * d
 
 
 def ray_directions(camera: Camera) -> jax.Array:
-    """f32[H, W, 3] world-space ray direction through each pixel centre, scaled to unit *forward* length.
-
-    dir[v, u] = mat @ ((u - cx) / fx, -(v - cy) / fy, -1): not normalised, so a hit at ray parameter t has
-    forward depth exactly t (the renderer relies on this), and project(pos + t * dir[v, u]) == (u, v).
-    """
-    u = jnp.arange(camera.width, dtype=jnp.float32)
-    v = jnp.arange(camera.height, dtype=jnp.float32)
-    x = jnp.broadcast_to(((u - camera.cx) / camera.fx)[None, :], (camera.height, camera.width))
-    y = jnp.broadcast_to((-(v - camera.cy) / camera.fy)[:, None], (camera.height, camera.width))
-    d_cam = jnp.stack([x, y, -jnp.ones_like(x)], axis=-1)  # [H, W, 3]
-    return d_cam @ jnp.swapaxes(camera.mat, -1, -2)  # row-vector form of mat @ d
+    """f32[H, W, 3] `pixel_rays` through every pixel centre: the renderer relies on their unit forward
+    length (t is depth), and project(pos + t * dir[v, u]) == (u, v)."""
+    v, u = jnp.mgrid[0 : camera.height, 0 : camera.width].astype(jnp.float32)
+    return pixel_rays(jnp.stack([u, v], axis=-1), camera)
 
 
 def box_corners(center: jax.Array, half_size: jax.Array, rotation: jax.Array) -> jax.Array:
