@@ -196,7 +196,7 @@ if (( ${DIAG:-1} )); then  # DIAG=0: closed loop only (the open-loop and groundi
   (( ${DIAG_TRAIN:-1} )) && diagnose full ${TASKS[0]} &
 fi
 wait
-head -n 12 $O/diagnostics_*.txt; cat $O/grounding_*.txt 2>/dev/null
+head -n 12 $O/diagnostics_*.txt 2>/dev/null; cat $O/grounding_*.txt 2>/dev/null
 python - $O <<'EOF'
 import glob, json, sys
 for f in sorted(glob.glob(f"{sys.argv[1]}/eval_*.json")):

@@ -51,6 +51,7 @@ import functools
 import json
 import logging
 import math
+import sys
 import time
 import zlib
 from collections.abc import Mapping, Sequence
@@ -543,7 +544,9 @@ def evaluate_agent(
     the ground truth of the env's current subtask as observation['gt_sketch'] (None where the target is
     not visible) and observation['gt_subtask'] (its text). Episodes stop early once every env of a chunk
     succeeded or failed. Every failed episode gets a cause (`attribute_failure`; a policy trained without
-    reasoning, `policy.ablation.reasoning` False, is not expected to reason).
+    reasoning, `policy.ablation.reasoning` False, is not expected to reason). Interrupted (Ctrl-C, or
+    SIGINT from `timeout`) after its first chunk, it reports the chunks that finished: `interrupted` True
+    and `num_envs` below `num_envs_requested`.
     """
     from sketcher_jax.agent import COUNTERS, TIMERS, AgentConfig, SketchAgent
 
@@ -569,83 +572,98 @@ def evaluate_agent(
     timers = dict.fromkeys((*TIMERS, "render_s", "physics_s"), 0.0)
     compile_s, wall_s = 0.0, 0.0
     key = jax.random.PRNGKey(seed + 1)
+    interrupted = False  # Ctrl-C or a timeout (SIGINT): report the chunks that finished
     for c in range(nchunks):
-        t_chunk = time.perf_counter()
-        state = reset(rngs[c * chunk : (c + 1) * chunk])
-        tvars = jax.device_get(state.info["task"])
-        first = c * chunk
-        instructions = [
-            env.instruction({k: v[b] for k, v in tvars.items()}, seed=seed * 100_003 + first + b)
-            for b in range(chunk)
-        ]
-        key, sub = jax.random.split(key)
-        agent.reset(instructions, sub)
-        episodes = _EpisodeLog(env, tvars, chunk)
-        funnel, placed = jnp.zeros((chunk, len(FUNNEL)), bool), placement_init(chunk)
-        local = {"render_s": 0.0, "physics_s": 0.0}
-        ran = max_steps
-        for t in range(max_steps):
-            t0 = time.perf_counter()
-            ego, wrist, gt = jax.device_get(observe(state))
-            proprio = np.asarray(state.obs["state"])
-            t1 = time.perf_counter()
-            local["render_s"] += t1 - t0
-            finished = (np.asarray(state.info["success_step"]) >= 0) | np.asarray(state.info["failed"])
-            if finished.all():
-                ran = t
-                break
-            extras = None
-            if hitl is not None:
-                extras = [
-                    {
-                        "gt_sketch": _gt_sketch(env, gt, b),
-                        "gt_subtask": episodes.gt_subtask(b, int(gt["subtask"][b])),
-                    }
-                    for b in range(chunk)
-                ]
-            episodes.before(agent)
-            actions = agent.act(ego, wrist, proprio, extras)
-            episodes.after(agent, gt, ~finished)
-            if writer is not None and c == 0:  # the view the agent acted on, with its sketch
-                _record(env, writer, state, ego, gt, agent, f"step {t + 1}")
-            t2 = time.perf_counter()
-            state = jax.block_until_ready(step(state, jnp.asarray(actions)))
-            local["physics_s"] += time.perf_counter() - t2
-            funnel, placed = funnel_fn(env)(funnel, state), placement_fn(env)(placed, state)
-            if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
-                compile_s = time.perf_counter() - t_chunk
-                bar = cli.progress_bar(nchunks * max_steps, f"{env.task.name} agent", "step", progress)
-                base = {**agent.timers, **local}
-                for k in local:
-                    local[k] = 0.0
+        try:
+            t_chunk = time.perf_counter()
+            state = reset(rngs[c * chunk : (c + 1) * chunk])
+            tvars = jax.device_get(state.info["task"])
+            first = c * chunk
+            instructions = [
+                env.instruction({k: v[b] for k, v in tvars.items()}, seed=seed * 100_003 + first + b)
+                for b in range(chunk)
+            ]
+            key, sub = jax.random.split(key)
+            agent.reset(instructions, sub)
+            episodes = _EpisodeLog(env, tvars, chunk)
+            funnel, placed = jnp.zeros((chunk, len(FUNNEL)), bool), placement_init(chunk)
+            local = {"render_s": 0.0, "physics_s": 0.0}
+            ran = max_steps
+            for t in range(max_steps):
+                t0 = time.perf_counter()
+                ego, wrist, gt = jax.device_get(observe(state))
+                proprio = np.asarray(state.obs["state"])
+                t1 = time.perf_counter()
+                local["render_s"] += t1 - t0
+                finished = (np.asarray(state.info["success_step"]) >= 0) | np.asarray(state.info["failed"])
+                if finished.all():
+                    ran = t
+                    break
+                extras = None
+                if hitl is not None:
+                    extras = [
+                        {
+                            "gt_sketch": _gt_sketch(env, gt, b),
+                            "gt_subtask": episodes.gt_subtask(b, int(gt["subtask"][b])),
+                        }
+                        for b in range(chunk)
+                    ]
+                episodes.before(agent)
+                actions = agent.act(ego, wrist, proprio, extras)
+                episodes.after(agent, gt, ~finished)
+                if writer is not None and c == 0:  # the view the agent acted on, with its sketch
+                    _record(env, writer, state, ego, gt, agent, f"step {t + 1}")
+                t2 = time.perf_counter()
+                state = jax.block_until_ready(step(state, jnp.asarray(actions)))
+                local["physics_s"] += time.perf_counter() - t2
+                funnel, placed = funnel_fn(env)(funnel, state), placement_fn(env)(placed, state)
+                if c == 0 and t == 0:  # the first step compiles everything: keep it out of the timings
+                    compile_s = time.perf_counter() - t_chunk
+                    bar = cli.progress_bar(nchunks * max_steps, f"{env.task.name} agent", "step", progress)
+                    base = {**agent.timers, **local}
+                    for k in local:
+                        local[k] = 0.0
+                if bar is not None:
+                    bar.update(1)
             if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.update(max_steps - ran)
-        steps_run.append(ran)
-        wall_s += time.perf_counter() - t_chunk
-        for k in TIMERS:
-            timers[k] += agent.timers[k] - (base[k] if c == 0 else 0.0)
-        for k in local:
-            timers[k] += local[k]
-        for k in COUNTERS:
-            counts[k].append(agent.counts[k])
-        finals.append(_final(env, state, funnel, placed))
-        causes += [
-            None if ok else attribute_failure(rec, reasoning=policy.ablation.reasoning)
-            for ok, rec in zip(finals[-1]["success"], episodes.records)
-        ]
+                bar.update(max_steps - ran)
+            steps_run.append(ran)
+            wall_s += time.perf_counter() - t_chunk
+            for k in TIMERS:
+                timers[k] += agent.timers[k] - (base[k] if c == 0 else 0.0)
+            for k in local:
+                timers[k] += local[k]
+            for k in COUNTERS:
+                counts[k].append(agent.counts[k])
+            finals.append(_final(env, state, funnel, placed))
+            causes += [
+                None if ok else attribute_failure(rec, reasoning=policy.ablation.reasoning)
+                for ok, rec in zip(finals[-1]["success"], episodes.records)
+            ]
+        except KeyboardInterrupt:
+            finals = finals[: len(causes) // chunk]  # the chunks whose every episode has its cause
+            if not finals:
+                raise
+            interrupted = True
+            log.warning(
+                "interrupted in chunk %d of %d: reporting the %d before it", c + 1, nchunks, len(finals)
+            )
+            break
     if bar is not None:
         bar.close()
     if writer is not None:
         writer.close()
-    per_env = {k: np.concatenate(v)[:num_envs] for k, v in counts.items()}
+    done = min(len(finals) * chunk, num_envs)  # num_envs unless interrupted
+    steps_run, causes = steps_run[: len(finals)], causes[:done]
+    per_env = {k: np.concatenate(v)[:done] for k, v in counts.items()}
     wall_s -= compile_s
-    episode_s = wall_s / nchunks  # envs of a chunk run side by side
+    episode_s = wall_s / len(finals)  # envs of a chunk run side by side
     out = summarize(
         env,
         finals,
-        num_envs,
+        done,
+        interrupted=interrupted,
+        num_envs_requested=num_envs,
         policy="agent",
         seed=seed,
         max_steps=max_steps,
@@ -657,8 +675,8 @@ def evaluate_agent(
         steps_run=steps_run,
         time_split_s=timers,
         episode_wall_s=episode_s,
-        failure_causes=causes[:num_envs],
-        failures=failure_breakdown(causes[:num_envs]),
+        failure_causes=causes,
+        failures=failure_breakdown(causes),
         attribution={"box_iou_min": BOX_IOU_MIN, "point_tolerance_px": POINT_TOLERANCE * S},
     )
     out["success_per_second"] = out["success_rate"] / max(episode_s, 1e-9)
@@ -767,25 +785,35 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
             a.task, image_width=S, image_height=S, disturb_prob=a.disturb, reference_box=a.reference_box
         )
         steps = a.max_steps or env.max_steps
-        metrics = evaluate_agent(
-            env,
-            policy,
-            a.num_envs,
-            a.seed,
-            steps,
-            config=AgentConfig(
-                replan_every=a.replan_every, retries=a.retries, ablate=a.ablate, ground_sketch=a.ground_sketch
-            ),
-            hitl=hitl,
-            chunk=a.chunk,
-            progress=not a.no_progress,
-            video=a.video,
-            video_envs=a.video_envs,
-        )
+        try:
+            metrics = evaluate_agent(
+                env,
+                policy,
+                a.num_envs,
+                a.seed,
+                steps,
+                config=AgentConfig(
+                    replan_every=a.replan_every,
+                    retries=a.retries,
+                    ablate=a.ablate,
+                    ground_sketch=a.ground_sketch,
+                ),
+                hitl=hitl,
+                chunk=a.chunk,
+                progress=not a.no_progress,
+                video=a.video,
+                video_envs=a.video_envs,
+            )
+        except KeyboardInterrupt:  # before the first chunk finished (after it, the metrics say how many)
+            print(
+                f"{p.prog}: interrupted before the first chunk of envs finished: nothing written",
+                file=sys.stderr,
+            )
+            return 130
         metrics["policy"] = str(Path(a.policy).absolute())
         metrics["quantize"] = a.quantize
         metrics["hitl_mode"] = a.hitl  # "oracle" and "oracle_target" are both an OracleCorrector
-        if a.diagnostics:
+        if a.diagnostics and not metrics["interrupted"]:
             from sketcher_jax.agent import open_loop_report
 
             metrics["open_loop"] = open_loop_report(
@@ -805,7 +833,8 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         json.dump(metrics, f, indent=2)
     lo, hi = metrics["success_ci95"]
     print(
-        f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] over {a.num_envs} envs, "
+        f"{a.task}: success {metrics['success_rate']:.3f} [{lo:.3f}, {hi:.3f}] "
+        f"over {metrics['num_envs']} envs, "
         f"subtasks {[None if x is None else round(x, 3) for x in metrics['subtask_completion']]} -> {a.out}"
     )
     if metrics["solved_rate"] != metrics["success_rate"]:
@@ -820,6 +849,11 @@ def _run(p: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         from sketcher_jax.agent import format_report
 
         print(format_report(metrics["open_loop"]))
+    if metrics.get("interrupted"):
+        print(
+            f"  interrupted: {metrics['num_envs']} of {a.num_envs} episodes finished, the metrics cover those"
+        )
+        return 130
     return 0
 
 

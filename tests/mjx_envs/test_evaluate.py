@@ -223,10 +223,12 @@ def test_ground_truth_sketcher_needs_the_ground_truth():
 # -- attribution in the closed loop -------------------------------------------------------------------------
 
 
-def test_attribution_in_the_closed_loop():
+def test_attribution_in_the_closed_loop(monkeypatch):
     """A scripted agent over 5 envs: env 0 plans right, env 1 names the wrong subtask, env 2 draws off
     target, env 3 never parses, env 4 never reasons. Then the ground truth replaces every plan, the
-    one that did not parse included."""
+    one that did not parse included. Last, two chunks of 5 interrupted in the second: the metrics cover
+    the first; interrupted in the first, the interrupt propagates."""
+    from sketcher_jax.agent import SketchAgent
     from tests.agent._scripted import scripted_policy
 
     policy = scripted_policy()
@@ -283,6 +285,32 @@ def test_attribution_in_the_closed_loop():
     # unparsed one, which then does not fall back
     assert m["hitl"] == "GroundTruthSketcher" and m["hitl_corrections"] == 4 and m["fallbacks"] == 0
     assert np.all(np.asarray(m["subtask_completion"]) == 0.0)  # 2 steps never finish a task
+    assert not m["interrupted"] and m["num_envs"] == m["num_envs_requested"] == n
+
+    act = SketchAgent.act
+
+    def act_until(limit):  # SketchAgent.act that raises at its (limit + 1)-th call
+        calls = []
+
+        def interrupted_act(self, *args):
+            calls.append(1)
+            if len(calls) > limit:
+                raise KeyboardInterrupt
+            return act(self, *args)
+
+        return interrupted_act
+
+    for limit in (2, 0):  # 2 steps per chunk: the second chunk's first step, the first chunk's
+        policy.script([[False] * n], {})
+        monkeypatch.setattr(SketchAgent, "act", act_until(limit))
+        if limit:
+            m = evaluate.evaluate_agent(env, policy, 2 * n, seed, 2, chunk=n, progress=False)
+            assert m["interrupted"] and (m["num_envs"], m["num_envs_requested"]) == (n, 2 * n)
+            assert len(m["failure_causes"]) == n and len(m["steps_run"]) == 1
+            assert m["failure_causes"] == ["gate_stuck"] * n  # scripted never to reason
+        else:
+            with pytest.raises(KeyboardInterrupt):
+                evaluate.evaluate_agent(env, policy, 2 * n, seed, 2, chunk=n, progress=False)
 
 
 def test_video_caption_wraps_to_the_frame():
