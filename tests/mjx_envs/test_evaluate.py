@@ -112,6 +112,39 @@ def test_cli_oracle_target_corrects_what_the_attribution_calls_off_target(monkey
         evaluate.make_hitl("human", 64)
 
 
+def test_cli_interrupted_writes_what_finished_and_exits_130(monkeypatch, tmp_path, capsys):
+    """An interrupt inside the first chunk: one line, no traceback, nothing written; after it: the
+    finished chunks' metrics are written and said to be partial. Exit code 130 either way."""
+    from sketcher_jax.agent import Policy
+
+    partial = {
+        "interrupted": True,
+        "num_envs": 2,
+        "success_rate": 0.5,
+        "success_ci95": [0.1, 0.9],
+        "solved_rate": 0.5,
+        "subtask_completion": [0.5],
+        "placement": {"n": 0},
+    }
+
+    def fake_evaluate(*args, **kwargs):
+        if not calls:
+            calls.append(1)
+            raise KeyboardInterrupt
+        return dict(partial)
+
+    calls = []
+    monkeypatch.setattr(Policy, "load", lambda path, **kwargs: types.SimpleNamespace(image_size=64))
+    monkeypatch.setattr(evaluate, "evaluate_agent", fake_evaluate)
+    out = tmp_path / "m.json"
+    argv = ["--task", "place_a2b_left", "--policy", str(tmp_path), "--num-envs", "4", "--out", str(out)]
+    assert evaluate.main(argv) == 130 and not out.exists()
+    err = capsys.readouterr().err
+    assert "interrupted before the first chunk" in err and "Traceback" not in err
+    assert evaluate.main(argv) == 130 and json.loads(out.read_text())["num_envs"] == 2
+    assert "interrupted: 2 of 4 episodes finished" in capsys.readouterr().out
+
+
 # -- failure attribution on hand-made records ------------------------------------------------------------
 
 
